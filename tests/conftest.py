@@ -1,0 +1,59 @@
+"""Shared fixtures: tiny synthetic worlds, generated once per test session."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from tools.config import SynthConfig
+
+
+def tiny_synth_config(**overrides) -> SynthConfig:
+    """A world small enough to render in a second or two: 160x120, few frames and objects."""
+    data = {
+        "seed": 5,
+        "rooms_min": 2,
+        "rooms_max": 2,
+        "instances": 10,
+        "camera": {"width": 160, "height": 120, "fx": 131.25, "fy": 131.25},
+        "trajectory": {"frames": 30},
+        "grid": {"frames": 36, "headings": 12},
+        "jpeg_quality": 98,
+    }
+    for key, value in overrides.items():
+        if isinstance(value, dict) and isinstance(data.get(key), dict):
+            data[key] = {**data[key], **value}
+        else:
+            data[key] = value
+    return SynthConfig.model_validate(data)
+
+
+def exact_synth_config() -> SynthConfig:
+    """The tiny world with one scan and no sensor noise: what is on disk is what was rendered."""
+    return tiny_synth_config(
+        scans=1,
+        depth_noise={"enabled": False},
+        colour_noise={"enabled": False},
+        jpeg_quality=100,
+    )
+
+
+@pytest.fixture(scope="session")
+def tiny_world(tmp_path_factory) -> Path:
+    """A two-scan world (robot tour and grid scan per scan) written by ``generate_world``."""
+    from tools.synth.world import generate_world
+
+    out = tmp_path_factory.mktemp("worlds") / "tiny"
+    generate_world(out, tiny_synth_config())
+    return out
+
+
+@pytest.fixture(scope="session")
+def exact_world(tmp_path_factory) -> Path:
+    """One scan without sensor noise, for checks of geometry against the renderer."""
+    from tools.synth.world import generate_world
+
+    out = tmp_path_factory.mktemp("worlds") / "exact"
+    generate_world(out, exact_synth_config())
+    return out

@@ -1,0 +1,328 @@
+"""The ``ssod`` command line.
+
+Bad input ends with one line naming the file and the problem and exit code 2; anything else
+that goes wrong is an internal error, exit code 1, with the traceback only under ``--debug``.
+"""
+
+from __future__ import annotations
+
+import sys
+import traceback
+from pathlib import Path
+from typing import TYPE_CHECKING, Annotated
+
+import typer
+from rich.console import Console
+from rich.markup import escape
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+from rich.table import Table
+
+from mapping.errors import InputError
+from tools.config import SsodConfig, commented_yaml, load_config, with_overrides
+
+if TYPE_CHECKING:  # the commands import these themselves, so `ssod --help` stays quick
+    from tools.seqinfo import SequenceInfo
+    from tools.synth.world import WorldSummary
+
+# "\b" keeps click from re-wrapping the block, which would break each example in two.
+EXAMPLES = """
+Examples:
+
+\b
+  ssod demo                                   # a synthetic house, generated and summarised
+  ssod synth --out worlds/house7 --seed 7     # a world: two scans, robot tour + grid scan
+  ssod info worlds/house7/grid_1              # what a sequence holds (AVD or TUM folder)
+  ssod info rgbd_dataset_freiburg1_desk --fx 517.3 --fy 516.5 --cx 318.6 --cy 255.3
+  ssod config > my.yaml && ssod --config my.yaml synth --out worlds/mine
+  ssod bench                                  # the benchmark suite -> bench/results.json
+"""
+
+app = typer.Typer(
+    name="ssod",
+    help="Self-supervised object discovery and detection from a robot's RGB-D frames.",
+    epilog=EXAMPLES,
+    no_args_is_help=True,
+    pretty_exceptions_enable=False,
+    rich_markup_mode=None,
+    add_completion=False,
+)
+DEMO_OUT = Path("runs/demo")
+console = Console()
+errors = Console(stderr=True)
+
+# Typer 0.2x ships its own copy of click, with its own exception classes; these names find the
+# classes of whichever click this typer runs on, so usage errors never pass for internal errors.
+_CLICK_ERROR = next(c for c in typer.BadParameter.__mro__ if c.__name__ == "ClickException")
+_ABORT = typer.Abort
+
+
+class State:
+    config_path: Path | None = None
+    debug: bool = False
+
+
+def _config() -> SsodConfig:
+    return load_config(State.config_path)
+
+
+@app.callback()
+def _options(
+    config: Annotated[
+        Path | None, typer.Option("--config", "-c", help="YAML config over the defaults.")
+    ] = None,
+    debug: Annotated[
+        bool, typer.Option("--debug", help="Show tracebacks of internal errors.")
+    ] = False,
+) -> None:
+    State.config_path = config
+    State.debug = debug
+
+
+@app.command("config")
+def config_command(
+    out: Annotated[
+        Path | None, typer.Option("--out", help="Write it to this file instead.")
+    ] = None,
+) -> None:
+    """Print the resolved configuration (defaults plus --config) as commented YAML."""
+    text = commented_yaml(_config()) + "\n"
+    if out is None:
+        sys.stdout.write(text)
+        return
+    from mapping.imageio import atomic_write_text
+
+    atomic_write_text(out, text)
+    console.print(f"wrote {escape(str(out))}")
+
+
+@app.command("synth")
+def synth_command(
+    out: Annotated[
+        Path, typer.Option("--out", "-o", help="World folder to create (must not exist).")
+    ],
+    seed: Annotated[
+        int | None, typer.Option("--seed", help="World seed (default: config).")
+    ] = None,
+    instances: Annotated[int | None, typer.Option("--instances", help="Object instances.")] = None,
+    rooms: Annotated[
+        int | None, typer.Option("--rooms", help="Exact number of rooms (1-4).")
+    ] = None,
+    frames: Annotated[int | None, typer.Option("--frames", help="Frames per capture.")] = None,
+    captures: Annotated[str | None, typer.Option("--captures", help="e.g. trajectory,grid")] = None,
+    scans: Annotated[int | None, typer.Option("--scans", help="1 or 2 scans of the house.")] = None,
+) -> None:
+    """Generate a synthetic house world in AVD's layout (plus TUM's files) and summarise it."""
+    config = _synth_overrides(_config(), seed, instances, rooms, frames, captures, scans)
+    _generate_and_show(out, config)
+
+
+def _synth_overrides(
+    config: SsodConfig,
+    seed: int | None,
+    instances: int | None,
+    rooms: int | None,
+    frames: int | None,
+    captures: str | None,
+    scans: int | None,
+) -> SsodConfig:
+    values = {"seed": seed, "instances": instances, "scans": scans}
+    if rooms is not None:
+        values.update(rooms_min=rooms, rooms_max=rooms)
+    if captures is not None:
+        values["captures"] = [c.strip() for c in captures.split(",") if c.strip()]
+    config = with_overrides(config, "synth", **values)
+    if frames is not None:
+        data = config.synth.model_dump(mode="json")
+        data["trajectory"]["frames"] = frames
+        data["grid"]["frames"] = frames
+        config = with_overrides(config, "synth", trajectory=data["trajectory"], grid=data["grid"])
+    return config
+
+
+def _generate_and_show(out: Path, config: SsodConfig) -> None:
+    from tools.synth.world import generate_world
+
+    # The bar starts at the first frame: a run refused up front (say, --out is taken) then prints
+    # its one error line and nothing else.
+    bar = _progress()
+    tasks: dict[str, int] = {}
+
+    def tick(scene: str, done: int, total: int) -> None:
+        if not tasks:
+            bar.start()
+        if scene not in tasks:
+            tasks[scene] = bar.add_task(scene, total=total)
+        bar.update(tasks[scene], completed=done)
+
+    try:
+        summary = generate_world(out, config.synth, progress=tick)
+    finally:
+        bar.stop()
+    _show_world(summary)
+
+
+def _progress() -> Progress:
+    return Progress(
+        TextColumn("{task.description:>14}"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TimeElapsedColumn(),
+        console=errors,
+        transient=False,
+    )
+
+
+def _show_world(summary: WorldSummary) -> None:
+    from collections import Counter
+
+    cats = Counter(i.category for i in summary.instances)
+    alike = sum(i.alike_of is not None for i in summary.instances)
+    console.print(
+        f"[bold]world[/] {escape(str(summary.path))}  seed {summary.seed}, {summary.rooms} rooms, "
+        f"{len(summary.instances)} instances ({', '.join(f'{n} {c}' for c, n in cats.items())}; "
+        f"{alike} look-alike pairs)"
+    )
+    table = Table("scene", "capture", "scan", "frames", "boxes", "instances seen", "frames/s")
+    for s in summary.scenes:
+        fps = s.frames / s.render_s if s.render_s > 0 else float("nan")
+        counts = (s.scan, s.frames, s.boxes, s.instances_seen)
+        table.add_row(s.name, s.kind, *map(str, counts), f"{fps:.1f}")
+    console.print(table)
+
+
+@app.command("demo")
+def demo_command(
+    out: Annotated[Path, typer.Option("--out", "-o", help="Where the demo world goes.")] = DEMO_OUT,
+) -> None:
+    """The main job on the embedded default: generate the default house and summarise it."""
+    from tools.synth.world import load_summary
+
+    config = _config()
+    existing = load_summary(out, config.synth)
+    if existing is not None:
+        console.print(
+            f"{escape(str(out))} already holds this world; showing it (remove it to regenerate)"
+        )
+        _show_world(existing)
+        return
+    _generate_and_show(out, config)
+
+
+@app.command("info")
+def info_command(
+    path: Annotated[Path, typer.Argument(help="A sequence folder (AVD scene or TUM).")],
+    format: Annotated[str | None, typer.Option("--format", help="auto, tum or avd.")] = None,
+    resize_width: Annotated[
+        int | None, typer.Option("--resize-width", help="Read at this width.")
+    ] = None,
+    intrinsics: Annotated[
+        Path | None, typer.Option("--intrinsics", help="TUM intrinsics file.")
+    ] = None,
+    fx: Annotated[float | None, typer.Option("--fx", help="TUM focal length x (px).")] = None,
+    fy: Annotated[float | None, typer.Option("--fy", help="TUM focal length y (px).")] = None,
+    cx: Annotated[float | None, typer.Option("--cx", help="TUM principal point x (px).")] = None,
+    cy: Annotated[float | None, typer.Option("--cy", help="TUM principal point y (px).")] = None,
+) -> None:
+    """What a sequence holds: format, frames, resolution, depth range, poses, annotations."""
+    from tools.seqinfo import open_configured, sequence_info
+
+    config = with_overrides(
+        _config(), "reader", format=format, resize_width=resize_width, intrinsics_file=intrinsics
+    )
+    override = {k: v for k, v in dict(fx=fx, fy=fy, cx=cx, cy=cy).items() if v is not None}
+    info = sequence_info(open_configured(path, config.reader, override))
+    table = Table("", "", title=escape(str(path)), show_header=False)
+    for key, value in _info_rows(info):
+        table.add_row(key, escape(value))
+    console.print(table)
+
+
+def _info_rows(info: SequenceInfo) -> list[tuple[str, str]]:
+    boxes = f"{info.boxes} boxes ({info.boxes_ignored} under the size filter)"
+    kinds = ", ".join(f"{n} {c}" for c, n in info.categories.items())
+    return [
+        ("format", info.format),
+        ("frames", str(info.frames)),
+        (
+            "resolution",
+            f"{info.width}x{info.height} ({info.camera_model} on disk, read as pinhole)",
+        ),
+        ("intrinsics", f"fx {info.fx:.2f}  fy {info.fy:.2f}  cx {info.cx:.2f}  cy {info.cy:.2f}"),
+        ("duration", f"{info.duration_s:.2f} s"),
+        (
+            "depth",
+            f"{info.depth_min_m:.3f} - {info.depth_max_m:.3f} m, "
+            f"{100 * info.depth_valid_share:.1f}% valid",
+        ),
+        ("poses", f"{info.posed_frames} of {info.frames} frames"),
+        ("view graph", f"{info.view_links} links"),
+        ("annotations", boxes if info.annotated else "none"),
+        ("instances", f"{info.instances_seen} seen of {info.instances}: {kinds}"),
+    ]
+
+
+@app.command("bench")
+def bench_command(
+    out: Annotated[
+        Path | None, typer.Option("--out", help="Results file (default: config).")
+    ] = None,
+    frames: Annotated[
+        int | None, typer.Option("--frames", help="Frames per benchmark world.")
+    ] = None,
+) -> None:
+    """Run the benchmark suite and print what each stage costs and achieves."""
+    from tools.bench import TARGETS, run_bench
+
+    config = with_overrides(_config(), "bench", out=str(out) if out else None, frames=frames)
+    results = run_bench(config, progress=lambda msg: errors.print(f"[dim]{msg}[/]"))
+    table = Table("figure", *[f"world {w['seed']}" for w in results["worlds"]], "target", "met")
+    for key in results["worlds"][0]:
+        if key in ("seed",):
+            continue
+        values = [_figure(w[key]) for w in results["worlds"]]
+        target = results["summary"].get(key)
+        met = "" if target is None else ("yes" if target["met"] else "[red]NO[/]")
+        table.add_row(key, *values, target["target"] if target else "", met)
+    console.print(table)
+    console.print(f"results: {config.bench.out}")
+    missed = [k for k in TARGETS if not results["summary"][k]["met"]]
+    if missed:
+        console.print(f"[red]targets missed:[/] {escape(str(missed))}")
+
+
+def _figure(value: object) -> str:
+    return f"{value:.2f}" if isinstance(value, float) else str(value)
+
+
+def main(argv: list[str] | None = None) -> None:
+    """Entry point: runs the app and turns failures into one line and an exit code."""
+    args = sys.argv[1:] if argv is None else argv
+    debug = "--debug" in args
+    try:
+        code = app(args=args, prog_name="ssod", standalone_mode=False)
+    except _ABORT:
+        errors.print("aborted")
+        sys.exit(130)
+    except _CLICK_ERROR as err:
+        err.show()
+        sys.exit(err.exit_code)
+    except InputError as err:
+        errors.print(f"error: {err}", markup=False, highlight=False, soft_wrap=True)
+        sys.exit(2)
+    except Exception as err:  # noqa: BLE001 - the last line of defence
+        if debug:
+            traceback.print_exc()
+        else:
+            errors.print(_internal_error_line(err), markup=False, highlight=False, soft_wrap=True)
+        sys.exit(1)
+    sys.exit(code if isinstance(code, int) else 0)
+
+
+def _internal_error_line(err: Exception) -> str:
+    # Only the message's first line: the promise is one line, and the traceback has the rest.
+    message = next(iter(str(err).splitlines()), "")
+    return f"internal error: {type(err).__name__}: {message} (rerun with --debug for the traceback)"
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,243 @@
+"""The one typed configuration tree of ssod, loaded from YAML, every field documented here.
+
+Components never read this tree themselves: ``tools`` factories pick the fields a component needs
+and hand them over as plain keyword arguments, so ``mapping`` and friends stay free of it.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Literal
+
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+
+from mapping.camera import MODELS
+from mapping.errors import InputError
+
+
+class Section(BaseModel):
+    """A config section: unknown keys are errors, values are checked, nothing changes later."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class ReaderConfig(Section):
+    """How sequences are read from disk."""
+
+    format: Literal["auto", "tum", "avd"] = Field(
+        "auto", description="Dataset layout; auto picks AVD for a folder with jpg_rgb/, else TUM."
+    )
+    resize_width: int | None = Field(
+        None, gt=0, le=8192, description="Resize frames to this width on read (aspect kept)."
+    )
+    undistort: bool = Field(True, description="Undistort rgb, depth and boxes to a pinhole camera.")
+    association_tolerance_s: float = Field(
+        0.02, gt=0, le=1.0, description="TUM: max rgb/depth timestamp difference for a pair (s)."
+    )
+    depth_factor: float | None = Field(
+        None,
+        gt=0,
+        description="TUM: depth units per metre (default 5000, or the intrinsics file's).",
+    )
+    intrinsics_file: Path | None = Field(
+        None, description="TUM: YAML/JSON with fx fy cx cy [width height model distortion]."
+    )
+
+
+class CameraConfig(Section):
+    """The synthetic camera (OpenCV conventions; cx, cy default to the image centre)."""
+
+    width: int = Field(640, ge=32, le=4096, description="Image width (px).")
+    height: int = Field(480, ge=32, le=4096, description="Image height (px).")
+    fx: float = Field(525.0, gt=0, description="Focal length along x (px).")
+    fy: float = Field(525.0, gt=0, description="Focal length along y (px).")
+    cx: float | None = Field(None, description="Principal point x (px); None = (width-1)/2.")
+    cy: float | None = Field(None, description="Principal point y (px); None = (height-1)/2.")
+    model: str = Field(
+        "PINHOLE", description=f"Lens model written to cameras.txt, one of {', '.join(MODELS)}."
+    )
+    distortion: list[float] = Field(
+        default_factory=list, description="OpenCV-order distortion coefficients for the model."
+    )
+
+    @model_validator(mode="after")
+    def _known_model(self) -> CameraConfig:
+        if self.model not in MODELS:
+            raise ValueError(f"unknown camera model {self.model!r}; allowed: {', '.join(MODELS)}")
+        return self
+
+
+class DepthNoiseConfig(Section):
+    """Depth camera model: axial sigma(z) = sigma_a_m + sigma_b * (z - sigma_z0_m)^2."""
+
+    enabled: bool = Field(True, description="Apply the depth noise model at all.")
+    sigma_a_m: float = Field(0.0012, ge=0, description="Constant term of the axial noise (m).")
+    sigma_b: float = Field(
+        0.0019, ge=0, description="Quadratic coefficient of the axial noise (1/m)."
+    )
+    sigma_z0_m: float = Field(0.4, ge=0, description="Depth of least noise (m).")
+    quantisation_m: float = Field(0.001, gt=0, description="Depth quantisation step (m).")
+    min_range_m: float = Field(0.3, ge=0, description="No depth nearer than this (m).")
+    max_range_m: float = Field(5.0, gt=0, description="No depth beyond this range limit (m).")
+    grazing_deg: float = Field(
+        78.0, gt=0, le=90, description="No depth where the ray meets the surface this obliquely."
+    )
+    edge_jump_m: float = Field(
+        0.04, gt=0, description="Depth jump (m, plus 2% of z) that counts as an occlusion edge."
+    )
+    edge_dropout: float = Field(0.6, ge=0, le=1, description="Share of far-side edge pixels lost.")
+    speckle_dropout: float = Field(0.002, ge=0, le=1, description="Share of pixels lost at random.")
+
+
+class ColourNoiseConfig(Section):
+    """Colour camera model: read noise plus shot-like noise growing with brightness."""
+
+    enabled: bool = Field(True, description="Apply the colour noise model at all.")
+    read_sigma: float = Field(2.0, ge=0, description="Read noise (grey levels).")
+    shot_scale: float = Field(0.25, ge=0, description="Shot noise variance per grey level.")
+    exposure_amplitude: float = Field(
+        0.06, ge=0, le=0.5, description="Slow auto-exposure drift, as a share of brightness."
+    )
+
+
+class TrajectoryConfig(Section):
+    """The continuous robot tour."""
+
+    frames: int = Field(300, ge=2, le=100000, description="Frames in the tour.")
+    rate_hz: float = Field(10.0, gt=0, le=100, description="Frame rate (Hz).")
+    max_speed_mps: float = Field(0.5, gt=0, description="Fastest driving speed (m/s).")
+    turn_rate_deg_s: float = Field(60.0, gt=0, description="Turn-in-place rate (deg/s).")
+    pitch_deg: float = Field(-15.0, ge=-60, le=60, description="Mean camera pitch (deg, up +).")
+
+
+class GridConfig(Section):
+    """The AVD-like scan: positions along a tour, several headings at each."""
+
+    frames: int = Field(300, ge=1, le=100000, description="Views wanted (positions x headings).")
+    headings: int = Field(12, ge=1, le=72, description="Views per position, evenly spaced.")
+    spacing_min_m: float = Field(0.3, gt=0, description="Least distance between positions (m).")
+    spacing_max_m: float = Field(0.6, gt=0, description="Greatest step between positions (m).")
+    pitch_deg: float = Field(-10.0, ge=-60, le=60, description="Camera pitch (deg, up +).")
+
+
+class SynthConfig(Section):
+    """Synthetic house worlds (``ssod synth``), the stand-in for AVD and the embedded default."""
+
+    seed: int = Field(0, ge=0, description="Everything in the world follows from this seed.")
+    rooms_min: int = Field(2, ge=1, le=4, description="Fewest rooms.")
+    rooms_max: int = Field(4, ge=1, le=4, description="Most rooms.")
+    instances: int = Field(32, ge=1, le=80, description="Household object instances.")
+    alike_pairs: int = Field(3, ge=0, description="Instance pairs that share a label design.")
+    moved_fraction: float = Field(
+        0.8, ge=0, le=1, description="Share of instances moved between scan 1 and scan 2."
+    )
+    scans: int = Field(2, ge=1, le=2, description="Scans of the house (the second moves objects).")
+    captures: list[Literal["trajectory", "grid"]] = Field(
+        default_factory=lambda: ["trajectory", "grid"],
+        description="Capture kinds recorded in each scan.",
+    )
+    camera_height_min_m: float = Field(0.6, gt=0, description="Lowest camera height (m).")
+    camera_height_max_m: float = Field(1.4, gt=0, description="Highest camera height (m).")
+    jpeg_quality: int = Field(95, ge=50, le=100, description="JPEG quality of the rgb images.")
+    min_visible_px: int = Field(20, ge=1, description="Fewest visible pixels for a box.")
+    render_threads: int = Field(0, ge=0, description="Ray-casting threads (0 = all cores).")
+    camera: CameraConfig = Field(default_factory=CameraConfig)
+    depth_noise: DepthNoiseConfig = Field(default_factory=DepthNoiseConfig)
+    colour_noise: ColourNoiseConfig = Field(default_factory=ColourNoiseConfig)
+    trajectory: TrajectoryConfig = Field(default_factory=TrajectoryConfig)
+    grid: GridConfig = Field(default_factory=GridConfig)
+
+    @model_validator(mode="after")
+    def _ranges(self) -> SynthConfig:
+        if self.rooms_min > self.rooms_max:
+            raise ValueError(f"rooms_min ({self.rooms_min}) exceeds rooms_max ({self.rooms_max})")
+        if self.camera_height_min_m > self.camera_height_max_m:
+            raise ValueError("camera_height_min_m exceeds camera_height_max_m")
+        return self
+
+
+class BenchConfig(Section):
+    """The fixed benchmark suite (``ssod bench``): worlds never used for tuning."""
+
+    seeds: list[int] = Field(
+        default_factory=lambda: [9001, 9002], description="Seeds of the benchmark worlds."
+    )
+    frames: int = Field(120, ge=10, description="Frames rendered per benchmark world.")
+    out: Path = Field(Path("bench/results.json"), description="Where the results are written.")
+
+
+class SsodConfig(Section):
+    """Everything ssod can be told; ``ssod config`` prints it resolved."""
+
+    reader: ReaderConfig = Field(default_factory=ReaderConfig)
+    synth: SynthConfig = Field(default_factory=SynthConfig)
+    bench: BenchConfig = Field(default_factory=BenchConfig)
+
+
+def load_config(path: Path | None = None) -> SsodConfig:
+    """The config in the YAML file ``path`` over the defaults (the defaults alone for None)."""
+    if path is None:
+        return SsodConfig()
+    path = Path(path)
+    try:
+        data = yaml.safe_load(path.read_text()) or {}
+    except FileNotFoundError:
+        raise InputError(path, "config file does not exist") from None
+    except IsADirectoryError:
+        raise InputError(path, "is a folder, not a config file") from None
+    except OSError as err:
+        raise InputError(path, f"cannot be read: {err.strerror or err}") from None
+    except UnicodeDecodeError:
+        raise InputError(path, "not a text file (expected UTF-8 YAML)") from None
+    except yaml.YAMLError as err:
+        line = getattr(getattr(err, "problem_mark", None), "line", None)
+        raise InputError(path, "not valid YAML", None if line is None else line + 1) from None
+    if not isinstance(data, dict):
+        raise InputError(path, "config must be a mapping of sections")
+    return validated(data, path)
+
+
+def validated(data: dict, source: str | Path = "<config>") -> SsodConfig:
+    """``data`` checked against the tree; the first problem becomes one InputError line."""
+    try:
+        return SsodConfig.model_validate(data)
+    except ValidationError as err:
+        first = err.errors()[0]
+        where = ".".join(str(p) for p in first["loc"]) or "config"
+        more = f" (and {err.error_count() - 1} more)" if err.error_count() > 1 else ""
+        raise InputError(source, f"{where}: {first['msg']}{more}") from None
+
+
+def with_overrides(config: SsodConfig, section: str, **values) -> SsodConfig:
+    """``config`` with fields of ``section`` replaced (None values are left alone), re-validated."""
+    data = config.model_dump(mode="json")
+    data[section].update({k: v for k, v in values.items() if v is not None})
+    return validated(data, "command line")
+
+
+def commented_yaml(model: BaseModel, indent: int = 0) -> str:
+    """YAML of ``model`` with each field's description as a comment above it."""
+    lines = []
+    pad = " " * indent
+    for name, field in type(model).model_fields.items():
+        value = getattr(model, name)
+        if field.description:
+            lines.append(f"{pad}# {field.description}")
+        if isinstance(value, BaseModel):
+            # A section without a docstring gets no comment (rather than an IndexError).
+            doc = next(iter((type(value).__doc__ or "").strip().splitlines()), "")
+            lines.append(f"{pad}{name}:  # {doc}" if doc else f"{pad}{name}:")
+            lines.append(commented_yaml(value, indent + 2))
+        else:
+            dumped = yaml.safe_dump({name: _plain(value)}, default_flow_style=True, width=1000)
+            lines.append(pad + dumped.strip().removeprefix("{").removesuffix("}"))
+    return "\n".join(lines)
+
+
+def _plain(value):
+    if isinstance(value, Path):
+        return str(value)
+    if isinstance(value, (list, tuple)):
+        return [_plain(v) for v in value]
+    return value
