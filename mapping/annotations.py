@@ -11,6 +11,7 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
+from mapping import imageio
 from mapping.errors import InputError
 from mapping.frame import BoxAnnotation, Instance, Neighbor
 
@@ -143,14 +144,8 @@ def adjacency_from_moves(
 
 def _text_lines(path: Path):
     """``(line number, fields)`` of a whitespace-separated text file, skipping blanks and #."""
-    try:
-        text = path.read_text(encoding="utf-8")
-    except (OSError, UnicodeDecodeError) as e:
-        raise InputError(path, f"cannot read: {e}") from None
-    for n, line in enumerate(text.splitlines(), start=1):
-        stripped = line.strip()
-        if stripped and not stripped.startswith("#"):
-            yield n, stripped.split()
+    for n, line in imageio.data_lines(path):
+        yield n, line.split()
 
 
 def _read_categories(path: Path) -> dict[str, str]:

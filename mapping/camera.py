@@ -174,16 +174,7 @@ class Rectifier:
 
     def _undistorted_box(self, x0: float, y0: float, x1: float, y1: float):
         # The border of a box bends under distortion: follow it, then take the extremes.
-        s = np.linspace(0.0, 1.0, 17)
-        xs, ys = x0 + (x1 - x0) * s, y0 + (y1 - y0) * s
-        border = np.concatenate(
-            [
-                np.stack([xs, np.full_like(xs, y0)], 1),
-                np.stack([xs, np.full_like(xs, y1)], 1),
-                np.stack([np.full_like(ys, x0), ys], 1),
-                np.stack([np.full_like(ys, x1), ys], 1),
-            ]
-        )
+        border = box_border((x0, y0, x1, y1), 17)
         xy = self.scaled.normalized_from_pixels(border - 0.5)  # edges -> pixel-centre coords
         k = self.intrinsics
         uv = xy * [k.fx, k.fy] + [k.cx, k.cy] + 0.5
@@ -194,3 +185,18 @@ def _centre_samples(n_in: int, n_out: int) -> np.ndarray:
     """Index of the raw pixel under each output pixel's centre."""
     centres = (np.arange(n_out) + 0.5) * (n_in / n_out) - 0.5
     return np.clip(np.round(centres), 0, n_in - 1).astype(np.intp)
+
+
+def box_border(box_xyxy, n: int) -> np.ndarray:
+    """``4n`` points (x, y) along the border of a box, ``n`` per side, corners included."""
+    x0, y0, x1, y1 = box_xyxy
+    s = np.linspace(0.0, 1.0, n)
+    xs, ys = x0 + (x1 - x0) * s, y0 + (y1 - y0) * s
+    return np.concatenate(
+        [
+            np.stack([xs, np.full_like(xs, y0)], 1),
+            np.stack([xs, np.full_like(xs, y1)], 1),
+            np.stack([np.full_like(ys, x0), ys], 1),
+            np.stack([np.full_like(ys, x1), ys], 1),
+        ]
+    )

@@ -135,3 +135,16 @@ def _truncation_problem(data: bytes) -> str | None:
     elif data.startswith(_PNG_MAGIC) and b"IEND" not in data[-12:]:
         return "truncated PNG (no IEND chunk at the end of the file)"
     return None
+
+
+def data_lines(path: str | Path):
+    """``(line number, stripped line)`` of a text file, skipping blank lines and # comments."""
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError) as e:
+        raise InputError(path, f"cannot read: {e}") from None
+    for n, line in enumerate(text.splitlines(), start=1):
+        stripped = line.strip()
+        if stripped and not stripped.startswith("#"):
+            yield n, stripped

@@ -220,14 +220,7 @@ def _data_lines(path: Path):
     """``(line number, stripped line)`` of a text file, skipping blank lines and # comments."""
     if not path.is_file():
         raise InputError(path, "does not exist")
-    try:
-        text = path.read_text(encoding="utf-8")
-    except (OSError, UnicodeDecodeError) as e:
-        raise InputError(path, f"cannot read: {e}") from None
-    for n, line in enumerate(text.splitlines(), start=1):
-        stripped = line.strip()
-        if stripped and not stripped.startswith("#"):
-            yield n, stripped
+    yield from imageio.data_lines(path)
 
 
 def _number(path: Path, line: int, text: str, what: str) -> float:

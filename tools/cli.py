@@ -54,6 +54,7 @@ errors = Console(stderr=True)
 # classes of whichever click this typer runs on, so usage errors never pass for internal errors.
 _CLICK_ERROR = next(c for c in typer.BadParameter.__mro__ if c.__name__ == "ClickException")
 _ABORT = typer.Abort
+ABORTED = 130  # the shell's code for a run ended by Ctrl-C
 
 
 class State:
@@ -184,9 +185,10 @@ def _show_world(summary: WorldSummary) -> None:
     )
     table = Table("scene", "capture", "scan", "frames", "boxes", "instances seen", "frames/s")
     for s in summary.scenes:
-        fps = s.frames / s.render_s if s.render_s > 0 else float("nan")
+        # A world read back from disk has no timings (world.json keeps none).
+        fps = f"{s.frames / s.render_s:.1f}" if s.render_s > 0 else "-"
         counts = (s.scan, s.frames, s.boxes, s.instances_seen)
-        table.add_row(s.name, s.kind, *map(str, counts), f"{fps:.1f}")
+        table.add_row(s.name, s.kind, *map(str, counts), fps)
     console.print(table)
 
 
@@ -302,7 +304,7 @@ def main(argv: list[str] | None = None) -> None:
         code = app(args=args, prog_name="ssod", standalone_mode=False)
     except _ABORT:
         errors.print("aborted")
-        sys.exit(130)
+        sys.exit(ABORTED)
     except _CLICK_ERROR as err:
         err.show()
         sys.exit(err.exit_code)
@@ -315,6 +317,9 @@ def main(argv: list[str] | None = None) -> None:
         else:
             errors.print(_internal_error_line(err), markup=False, highlight=False, soft_wrap=True)
         sys.exit(1)
+    if code == ABORTED:
+        # Typer 0.2x turns Ctrl-C into a silent exit code 130 instead of raising Abort.
+        errors.print("aborted")
     sys.exit(code if isinstance(code, int) else 0)
 
 

@@ -195,7 +195,8 @@ def load_config(path: Path | None = None) -> SsodConfig:
         raise InputError(path, "not valid YAML", None if line is None else line + 1) from None
     if not isinstance(data, dict):
         raise InputError(path, "config must be a mapping of sections")
-    return validated(data, path)
+    # A section whose lines are all commented out reads as null: it means "the defaults".
+    return validated({k: {} if v is None else v for k, v in data.items()}, path)
 
 
 def validated(data: dict, source: str | Path = "<config>") -> SsodConfig:

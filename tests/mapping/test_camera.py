@@ -4,7 +4,7 @@ import cv2
 import numpy as np
 import pytest
 
-from mapping.camera import MODELS, CameraModel, Rectifier
+from mapping.camera import MODELS, CameraModel, Rectifier, box_border
 from mapping.frame import Intrinsics
 from mapping.geometry import box_iou
 
@@ -90,17 +90,7 @@ def test_normalized_from_pixels_inverts_projection():
 
 def distorted_box(camera: CameraModel, rect: Intrinsics, box, n: int = 400):
     """The raw box around the distorted border of a rectified box (as an annotator draws it)."""
-    s = np.linspace(0.0, 1.0, n)
-    x0, y0, x1, y1 = box
-    xs, ys = x0 + (x1 - x0) * s, y0 + (y1 - y0) * s
-    border = np.concatenate(
-        [
-            np.stack([xs, np.full_like(xs, y0)], 1),
-            np.stack([xs, np.full_like(xs, y1)], 1),
-            np.stack([np.full_like(ys, x0), ys], 1),
-            np.stack([np.full_like(ys, x1), ys], 1),
-        ]
-    )
+    border = box_border(box, n)
     xy = (border - 0.5 - [rect.cx, rect.cy]) / [rect.fx, rect.fy]  # edges -> centres -> rays
     pts = np.concatenate([xy, np.ones((len(xy), 1))], 1)
     raw, _ = cv2.projectPoints(pts, np.zeros(3), np.zeros(3), rect.K, np.array(camera.distortion))

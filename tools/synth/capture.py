@@ -69,9 +69,9 @@ class FloorMap:
         ij = np.clip(ij, 0, np.array(self.ok.shape) - 1)
         return self.clearance[ij[:, 0], ij[:, 1]]
 
-    def nearest_ok(self, xy) -> np.ndarray:
-        """The clear spot nearest to ``xy``, preferring roomy ones."""
-        d = np.linalg.norm(self.centres - np.asarray(xy), axis=-1) - 0.5 * self.clearance
+    def nearest_ok(self, xy, roomy: float = 0.5) -> np.ndarray:
+        """The clear spot nearest to ``xy``, preferring roomy ones by ``roomy`` m per m."""
+        d = np.linalg.norm(self.centres - np.asarray(xy), axis=-1) - roomy * self.clearance
         d[~self.ok] = np.inf
         i, j = np.unravel_index(np.argmin(d), d.shape)
         return self.centres[i, j]
@@ -120,7 +120,7 @@ def tour(house: House, floor: FloorMap, rooms: list[int]):
         if k + 1 < len(rooms):
             views = house.viewpoints.get(r, [])
             views = sorted(views, key=lambda p: np.arctan2(p[1] - centre[1], p[0] - centre[0]))
-            stops += [(floor.nearest_ok(p), "view") for p in views]
+            stops += [(floor.nearest_ok(p, roomy=0.0), "view") for p in views]
     legs = [floor.path(a, b) for (a, _), (b, _) in zip(stops[:-1], stops[1:])]
     raw = np.concatenate([legs[0]] + [leg[1:] for leg in legs[1:]])
     route = _resampled(_smoothed(raw, floor), 0.02)

@@ -50,7 +50,7 @@ class House:
     parts: list[Part] = field(default_factory=list)
     supports: list[Support] = field(default_factory=list)
     footprints: list[tuple[float, float, float, float]] = field(default_factory=list)
-    # Spots ~0.55 m in front of furniture that holds objects, per room: where a robot looks closely.
+    # Spots ~0.4 m in front of furniture that holds objects, per room: where a robot looks closely.
     viewpoints: dict[int, list[tuple[float, float]]] = field(default_factory=dict)
 
     @property
@@ -233,7 +233,7 @@ def _furnish(
             _add_piece(house, built, cx, cy, yaw)
             house.footprints.append(fp)
             if built[1]:
-                reach = d / 2 + 0.55
+                reach = d / 2 + 0.4
                 house.viewpoints.setdefault(room_index, []).append((cx - s * reach, cy + c * reach))
             break
 

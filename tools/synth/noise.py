@@ -45,8 +45,8 @@ class DepthNoise:
     def apply(self, rng: np.random.Generator, depth_m: np.ndarray, cos_incidence: np.ndarray):
         """The depth a sensor reports for true depth ``depth_m``: noisy, quantised, with holes."""
         z = depth_m.astype(np.float32)
-        valid = (z >= self.min_range_m) & (z <= self.max_range_m)
         if not self.enabled:
+            valid = (z >= self.min_range_m) & (z <= self.max_range_m)
             return np.where(valid, z, 0.0).astype(np.float32)
         sigma = (
             np.float32(self.sigma_a_m)
@@ -55,6 +55,7 @@ class DepthNoise:
         z = z + gaussian(rng, z.shape) * sigma
         step = np.float32(self.quantisation_m)
         z = np.round(z / step) * step
+        valid = (depth_m > 0) & (z >= self.min_range_m) & (z <= self.max_range_m)
         valid &= cos_incidence > np.cos(np.deg2rad(self.grazing_deg))
         valid &= ~self._edge_holes(rng, depth_m)
         valid &= rng.random(z.shape) >= self.speckle_dropout

@@ -153,7 +153,7 @@ class Renderer:
         rays = np.empty((len(directions), 6), dtype=np.float32)
         rays[:, :3] = origin
         rays[:, 3:] = directions
-        return scene.cast_rays(o3d.core.Tensor(rays), nthreads=self.nthreads)
+        return scene.cast_rays(o3d.core.Tensor.from_numpy(rays), nthreads=self.nthreads)
 
     def render(
         self, T_world_cam: np.ndarray, camera: CameraModel, exposure: float = 1.0

@@ -151,20 +151,27 @@ def generate_world(
     if partial.exists():
         shutil.rmtree(partial)
     partial.mkdir(parents=True)
-    world = build_world(cfg)
-    summary = WorldSummary(out, cfg.seed, len(world.house.rooms), world.instances)
-    camera = camera_model(cfg)
-    for scan in range(1, cfg.scans + 1):
-        renderer = world.renderer(scan)
-        for kind in cfg.captures:
-            name = f"{kind}_{scan}"
-            capture = world.capture(scan, kind)
-            started = time.perf_counter()
-            scene = _render_scene(partial / name, world, renderer, camera, capture, scan, progress)
-            summary.scenes.append(
-                SceneSummary(name, kind, scan, *scene, time.perf_counter() - started)
-            )
-    _write_world_files(partial, world, summary)
+    try:
+        world = build_world(cfg)
+        summary = WorldSummary(out, cfg.seed, len(world.house.rooms), world.instances)
+        camera = camera_model(cfg)
+        for scan in range(1, cfg.scans + 1):
+            renderer = world.renderer(scan)
+            for kind in cfg.captures:
+                name = f"{kind}_{scan}"
+                capture = world.capture(scan, kind)
+                started = time.perf_counter()
+                scene = _render_scene(
+                    partial / name, world, renderer, camera, capture, scan, progress
+                )
+                summary.scenes.append(
+                    SceneSummary(name, kind, scan, *scene, time.perf_counter() - started)
+                )
+        _write_world_files(partial, world, summary)
+    except BaseException:
+        # A failed or interrupted run (Ctrl-C included) leaves no half world behind at all.
+        shutil.rmtree(partial, ignore_errors=True)
+        raise
     if out.exists():
         out.rmdir()
     partial.rename(out)
