@@ -107,7 +107,7 @@ class FloorMap:
         return flat[np.array(order[::-1])]
 
 
-def tour(house: House, floor: FloorMap, rooms: list[int]):
+def tour(house: House, floor: FloorMap, rooms: list[int], views_per_room: int | None = None):
     """A smooth clear route through ``rooms`` in order (Mx2, ~2 cm apart) and its stops.
 
     In each room but the last it goes to the centre, then close past the furniture that holds
@@ -120,7 +120,9 @@ def tour(house: House, floor: FloorMap, rooms: list[int]):
         if k + 1 < len(rooms):
             views = house.viewpoints.get(r, [])
             views = sorted(views, key=lambda p: np.arctan2(p[1] - centre[1], p[0] - centre[0]))
+            views = views[:views_per_room] if views_per_room is not None else views
             stops += [(floor.nearest_ok(p, roomy=0.0), "view") for p in views]
+    stops[0] = (stops[0][0], "start")  # the one full look around
     legs = [floor.path(a, b) for (a, _), (b, _) in zip(stops[:-1], stops[1:])]
     raw = np.concatenate([legs[0]] + [leg[1:] for leg in legs[1:]])
     route = _resampled(_smoothed(raw, floor), 0.02)
@@ -206,15 +208,26 @@ def trajectory(
     order = room_order(house)[:-1]
     duration = frames / rate_hz
     omega = np.deg2rad(turn_rate_deg)
-    for k in range(len(order), 0, -1):  # as many rooms as the budget allows, then back home
-        route, stops = tour(house, floor, order[:k] + [0])
-        turn_time = sum(sum(abs(a) for a in _turns(kind, 1.0)) for _, kind in stops) / omega
-        speed = 0.02 * (len(route) - 1) / max(duration - turn_time, 1e-6)
-        if speed <= max_speed:
+    # As many rooms (and stops at furniture) as the frame budget allows, then back home.
+    plans = [(k, v) for k in range(len(order), 0, -1) for v in (None, 2, 1, 0)]
+    for n, (k, views) in enumerate(plans):
+        route, stops = tour(house, floor, order[:k] + [0], views)
+        if len(route) < 50:  # one room and no stops: circle in it instead
+            route, stops = _room_loop(house, floor), [(0, "start")]
+        yaw_path = _headings(route)
+        signs = rng.choice([1.0, -1.0], size=len(stops))
+        length = 0.02 * (len(route) - 1)
+        speed = max_speed
+        for _ in range(4):  # turning time depends a little on speed: settle it
+            t, xy, yaw = _timeline(route, yaw_path, stops, signs, speed, omega)
+            still = t[-1] - length / speed
+            speed = length / max(duration - still, 1e-6)
+            if speed > max_speed:
+                break
+        if speed <= max_speed or n == len(plans) - 1:
+            speed = min(speed, max_speed)
+            t, xy, yaw = _timeline(route, yaw_path, stops, signs, speed, omega)
             break
-    yaw_path = _headings(route)
-    speed = min(speed, max_speed)
-    t, xy, yaw = _timeline(route, yaw_path, stops, speed, omega, rng)
     times = np.arange(frames) / rate_hz
     x = np.interp(times, t, xy[:, 0])
     y = np.interp(times, t, xy[:, 1])
@@ -226,34 +239,60 @@ def trajectory(
     return Capture("trajectory", times, poses)
 
 
+def _room_loop(house: House, floor: FloorMap) -> np.ndarray:
+    """A clear circle of ~0.8 m radius in the first room (a house too cramped for a tour)."""
+    cx, cy = house.rooms[0].center
+    a = np.linspace(0, 2 * np.pi, 200)
+    ring = np.stack([cx + 0.8 * np.cos(a), cy + 0.8 * np.sin(a)], 1)
+    return _resampled(np.array([floor.nearest_ok(p) for p in ring]), 0.02)
+
+
 def _turns(kind: str, sign: float) -> list[float]:
-    """Turns in place (rad, in order) at a stop: a full look around, or a sweep over furniture."""
-    if kind == "centre":
+    """Turns in place (rad, in order) at a stop: a full look around where the tour starts, a
+    look to either side in each room, a short sweep over furniture."""
+    if kind == "start":
         return [sign * 2 * np.pi]
-    return [sign * np.deg2rad(40), -sign * np.deg2rad(80), sign * np.deg2rad(40)]
+    half = np.deg2rad(90 if kind == "centre" else 25)
+    return [sign * half, -2 * sign * half, sign * half]
 
 
-def _timeline(route, yaw_path, stops, speed, omega, rng):
-    """Dense (t, xy, yaw) samples: drive at ``speed`` with a pan, turn in place at the stops."""
+def _timeline(route, yaw_path, stops, signs, speed, omega):
+    """Dense (t, xy, yaw) samples: drive at ``speed`` with a pan, turn in place at the stops.
+
+    The yaw never turns faster than ``omega`` (rad/s): where the route bends sharply, the robot
+    stops and turns in place first, as a real base does.
+    """
     ts, xys, yaws = [0.0], [route[0]], [yaw_path[0]]
     dt_step = 0.02 / max(speed, 1e-6)
     pan_amp, pan_period = np.deg2rad(30.0), 7.0
-    at = {k: _turns(kind, rng.choice([1.0, -1.0])) for k, kind in stops}
+    at = {k: _turns(kind, sign) for (k, kind), sign in zip(stops, signs)}
     offset = 0.0  # accumulated turns in place (whole turns or sweeps that come back)
+
+    def turn_in_place(angle: float, eased: bool = True) -> None:
+        # A base speeds up and slows down (cosine profile, peak rate omega), never jerks.
+        duration = abs(angle) / omega * (np.pi / 2 if eased else 1.0)
+        n = max(2, int(duration / 0.05))
+        start = yaws[-1]
+        s = np.linspace(0.0, 1.0, n)[1:]
+        profile = (1 - np.cos(np.pi * s)) / 2 if eased else s
+        for a in angle * profile:
+            ts.append(ts[-1] + duration / (n - 1))
+            xys.append(xys[-1])
+            yaws.append(start + a)
+
     for k in range(1, len(route)):
         for angle in at.pop(k - 1, []):
-            n = max(2, int(abs(angle) / omega / 0.05))
-            start = yaws[-1]
-            for a in np.linspace(0, angle, n)[1:]:
-                ts.append(ts[-1] + abs(angle) / omega / (n - 1))
-                xys.append(xys[-1])
-                yaws.append(start + a)
+            turn_in_place(angle)
             offset += angle
+        envelope = np.sin(np.pi * k / (len(route) - 1))
+        pan = pan_amp * envelope * np.sin(2 * np.pi * (ts[-1] + dt_step) / pan_period)
+        wanted = yaw_path[k] + offset + pan
+        excess = abs(wanted - yaws[-1]) - omega * dt_step
+        if excess > 0:
+            turn_in_place(np.sign(wanted - yaws[-1]) * excess, eased=False)
         ts.append(ts[-1] + dt_step)
         xys.append(route[k])
-        envelope = np.sin(np.pi * k / (len(route) - 1))
-        pan = pan_amp * envelope * np.sin(2 * np.pi * ts[-1] / pan_period)
-        yaws.append(yaw_path[k] + offset + pan)
+        yaws.append(wanted)
     return np.array(ts), np.array(xys), np.array(yaws)
 
 

@@ -87,8 +87,8 @@ def _wall_with_door(
 def _wall_piece(axis, fixed, s0, s1, z0, z1, texture) -> Part:
     length, mid, zc, h = s1 - s0, (s0 + s1) / 2, (z0 + z1) / 2, z1 - z0
     if axis == "x":
-        return box_part((mid, fixed, zc), (length, WALL_T, h), texture, uv_scale_m=0.8)
-    return box_part((fixed, mid, zc), (WALL_T, length, h), texture, uv_scale_m=0.8)
+        return box_part((mid, fixed, zc), (length, WALL_T, h), texture, uv_scale_m=1.6)
+    return box_part((fixed, mid, zc), (WALL_T, length, h), texture, uv_scale_m=1.6)
 
 
 def _shell(rng: np.random.Generator, rooms: list[Room], atlas: Atlas) -> tuple[list, list]:
@@ -114,10 +114,12 @@ def _shell(rng: np.random.Generator, rooms: list[Room], atlas: Atlas) -> tuple[l
     for r in rooms:
         floor = atlas.add(textures.surface_texture(rng, "floor"))
         size = (r.x1 - r.x0, r.y1 - r.y0, 0.05)
-        parts.append(box_part((*r.center, -0.025), size, floor, uv_scale_m=1.0))
+        parts.append(box_part((*r.center, -0.025), size, floor, uv_scale_m=2.0))
     ceiling = atlas.add(textures.surface_texture(rng, "ceiling"))
     size = (x1 - x0 + 2 * WALL_T, y1 - y0 + 2 * WALL_T, 0.05)
-    parts.append(box_part(((x0 + x1) / 2, (y0 + y1) / 2, WALL_H + 0.025), size, ceiling))
+    parts.append(
+        box_part(((x0 + x1) / 2, (y0 + y1) / 2, WALL_H + 0.025), size, ceiling, uv_scale_m=2.0)
+    )
     return parts, doors
 
 
@@ -243,7 +245,7 @@ def _add_piece(house: House, built, cx: float, cy: float, yaw: float) -> None:
     c, s = np.cos(yaw), np.sin(yaw)
     for _, (lx, ly, lz), size, texture in pieces:
         wx, wy = cx + c * lx - s * ly, cy + s * lx + c * ly
-        house.parts.append(box_part((wx, wy, lz), size, texture, yaw=yaw, uv_scale_m=0.6))
+        house.parts.append(box_part((wx, wy, lz), size, texture, yaw=yaw, uv_scale_m=1.0))
     for x0, y0, x1, y1, z, clearance in supports:
         corners = np.array([[x0, y0], [x1, y1]])
         world = np.stack(
