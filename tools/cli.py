@@ -210,6 +210,61 @@ def demo_command(
     _generate_and_show(out, config)
 
 
+@app.command("map")
+def map_command(
+    path: Annotated[Path, typer.Argument(help="A sequence folder (AVD scene or TUM).")],
+    out: Annotated[Path, typer.Option("--out", "-o", help="Run folder for the results.")],
+    poses: Annotated[
+        str | None, typer.Option("--poses", help="gt, estimate (default) or refine.")
+    ] = None,
+    format: Annotated[str | None, typer.Option("--format", help="auto, tum or avd.")] = None,
+    resize_width: Annotated[
+        int | None, typer.Option("--resize-width", help="Read at this width.")
+    ] = None,
+) -> None:
+    """Poses for every frame (given, estimated or refined), the fused map, the trajectory error."""
+    from tools.mapping_stage import run
+    from tools.seqinfo import open_configured
+
+    config = with_overrides(_config(), "reader", format=format, resize_width=resize_width)
+    config = with_overrides(config, "mapping", poses=poses)
+    seq = open_configured(path, config.reader)
+    bar = _progress()
+    tasks: dict[str, int] = {}
+
+    def tick(stage: str, done: int, total: int) -> None:
+        if not tasks:
+            bar.start()
+        if stage not in tasks:
+            tasks[stage] = bar.add_task(stage, total=total)
+        bar.update(tasks[stage], completed=done)
+
+    try:
+        outcome = run(seq, out, config, progress=tick)
+    finally:
+        bar.stop()
+    m = outcome.metrics["mapping"]
+    columns = ("frames", "keyframes", "loops kept/dropped", "lost", "ATE m", "ATE %path",
+               "poses s", "map s", "frames/s")  # fmt: skip
+    table = Table(*columns, title=f"{escape(str(path))}: {m['mode']}")
+    ate = m.get("ate_rmse_m")
+    table.add_row(
+        str(m["frames"]),
+        str(m["keyframes"]),
+        f"{m['loops_accepted']} / {m['loops_rejected']}",
+        str(m["lost_frames"]),
+        "-" if ate is None else f"{ate:.3f}",
+        "-" if ate is None else f"{m['ate_pct_path']:.2f}",
+        f"{m['seconds']['poses']:.1f}",
+        f"{m['seconds']['tsdf']:.1f}",
+        f"{m['fps']:.1f}",
+    )
+    console.print(table)
+    console.print(
+        f"run folder: {escape(str(out))} (trajectory.tum, map.ply, mesh.ply, metrics.json)"
+    )
+
+
 @app.command("info")
 def info_command(
     path: Annotated[Path, typer.Argument(help="A sequence folder (AVD scene or TUM).")],

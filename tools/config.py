@@ -167,10 +167,85 @@ class BenchConfig(Section):
     out: Path = Field(Path("bench/results.json"), description="Where the results are written.")
 
 
+class OdometryConfig(Section):
+    """Frame-to-frame odometry (Open3D RGB-D odometry, KISS-ICP as the fallback)."""
+
+    width: int = Field(160, ge=32, le=4096, description="Width (px) the odometry works at.")
+    method: Literal["hybrid", "intensity", "depth"] = Field(
+        "hybrid", description="Open3D RGB-D odometry residual of the first try."
+    )
+    iterations: list[int] = Field(
+        default_factory=lambda: [30, 20, 10],
+        description="Iterations per pyramid level, coarse to fine.",
+    )
+    depth_max_m: float = Field(5.0, gt=0, description="Depth beyond this is ignored (m).")
+    depth_diff_m: float = Field(0.07, gt=0, description="Depth outlier truncation (m).")
+    good_fitness: float = Field(
+        0.85, ge=0, le=1, description="Fitness that accepts the constant-velocity try alone."
+    )
+    min_fitness: float = Field(
+        0.3, ge=0, le=1, description="Least fitness believed; below it the frame is lost."
+    )
+    kiss_fallback: bool = Field(True, description="Register by KISS-ICP where RGB-D fails.")
+    kiss_voxel_m: float = Field(0.1, gt=0, description="KISS-ICP voxel size (m).")
+    kiss_stride: int = Field(4, ge=1, le=32, description="Use every n-th depth pixel for KISS.")
+
+
+class GraphConfig(Section):
+    """Keyframes and the pose graph (GTSAM, Levenberg-Marquardt)."""
+
+    keyframe_translation_m: float = Field(0.15, gt=0, description="New keyframe after this move.")
+    keyframe_rotation_deg: float = Field(10.0, gt=0, description="New keyframe after this turn.")
+    odometry_sigmas: list[float] = Field(
+        default_factory=lambda: [0.01, 0.01, 0.01, 0.02, 0.02, 0.02],
+        description="Odometry edge noise: 3 rotation (rad) then 3 translation (m) sigmas.",
+    )
+    refine_prior_sigmas: list[float] = Field(
+        default_factory=lambda: [0.05, 0.05, 0.05, 0.1, 0.1, 0.1],
+        description="refine mode: prior noise on the given poses (rad x3, m x3).",
+    )
+    robust_kernel: Literal["cauchy", "huber"] = Field("cauchy", description="Loop M-estimator.")
+    kernel_width: float = Field(1.0, gt=0, description="M-estimator width (whitened units).")
+    loop_radius_m: float = Field(1.0, gt=0, description="Loop candidates: keyframes this near.")
+    loop_angle_deg: float = Field(40.0, gt=0, le=180, description="...and views this aligned.")
+    loop_min_gap_keyframes: int = Field(20, ge=1, description="...and this many keyframes apart.")
+    loops_per_keyframe: int = Field(2, ge=0, description="Candidates tried per keyframe.")
+    loop_min_fitness: float = Field(0.6, ge=0, le=1, description="Fitness that accepts a loop.")
+    loop_max_correction_m: float = Field(
+        0.75, gt=0, description="A loop may move its keyframe at most this far from odometry."
+    )
+    loop_point_sigma_m: float = Field(
+        0.05, gt=0, description="Point noise that scales a loop's information matrix (m)."
+    )
+
+
+class TsdfConfig(Section):
+    """The fused map (Open3D VoxelBlockGrid; CUDA when present)."""
+
+    voxel_size_m: float = Field(0.02, gt=0, le=1, description="Voxel size (m).")
+    sdf_trunc_voxels: float = Field(4.0, gt=0, description="Truncation, in voxels.")
+    block_count: int = Field(16384, ge=64, description="Voxel blocks allocated up front.")
+    depth_max_m: float = Field(4.0, gt=0, description="Depth fused up to this range (m).")
+    device: str = Field("auto", description="auto, cpu or cuda[:N].")
+    every_nth_frame: int = Field(1, ge=1, description="Fuse every n-th frame.")
+
+
+class MappingConfig(Section):
+    """The mapping stage (``ssod map``): poses, keyframes and loops, the fused map."""
+
+    poses: Literal["gt", "estimate", "refine"] = Field(
+        "estimate", description="gt: the sequence's poses; estimate: from scratch; refine."
+    )
+    odometry: OdometryConfig = Field(default_factory=OdometryConfig)
+    graph: GraphConfig = Field(default_factory=GraphConfig)
+    tsdf: TsdfConfig = Field(default_factory=TsdfConfig)
+
+
 class SsodConfig(Section):
     """Everything ssod can be told; ``ssod config`` prints it resolved."""
 
     reader: ReaderConfig = Field(default_factory=ReaderConfig)
+    mapping: MappingConfig = Field(default_factory=MappingConfig)
     synth: SynthConfig = Field(default_factory=SynthConfig)
     bench: BenchConfig = Field(default_factory=BenchConfig)
 

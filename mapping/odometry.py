@@ -1,0 +1,316 @@
+"""Frame-to-frame odometry: Open3D's RGB-D odometry, KISS-ICP on depth points, and the policy.
+
+Every estimator answers the same question: ``T_target_source``, the pose of the ``source``
+frame's camera in the ``target`` frame's camera (a registration maps source into target; for
+consecutive frames, source = current, target = previous, so the result is ``T_prev_cur``).
+
+The policy (``OdometryPolicy``) does what the measurements on the synthetic houses asked for:
+Open3D's hybrid (photometric + geometric) odometry from a constant-velocity guess is the most
+accurate, but a wrong guess (the robot stops turning, or reverses) sends it to a wrong minimum
+with a still decent fitness; a second try from the identity (and from a caller's guess, such as
+the nominal motion of a grid-scan move) is cheap and fixes that. Where photometric alignment has
+nothing to hold (bare walls, a blurred frame), KISS-ICP registers the two depth clouds; where
+both fail (no depth), the step keeps the last velocity and is flagged as lost.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+import open3d as o3d
+
+from mapping.frame import Frame
+from mapping.geometry import backproject, rigidity_problem
+
+_O = o3d.t.pipelines.odometry
+_METHODS = {
+    "hybrid": _O.Method.Hybrid,
+    "intensity": _O.Method.Intensity,
+    "depth": _O.Method.PointToPlane,
+}
+
+
+@dataclass(frozen=True, eq=False)
+class OdometryStep:
+    """One registration: ``T_target_source`` (4x4) and how much to trust it.
+
+    ``fitness`` is the share of source pixels (or points) with a correspondence; ``inlier_rmse_m``
+    their residual; ``source`` names the estimator that won (``rgbd``, ``rgbd-identity``,
+    ``rgbd-guess``, ``kiss`` or ``velocity`` when nothing registered); ``lost`` flags the last.
+    """
+
+    T_target_source: np.ndarray
+    fitness: float
+    inlier_rmse_m: float
+    source: str
+    lost: bool = False
+
+
+class RgbdOdometry:
+    """Open3D tensor RGB-D odometry (multi-scale), on frames downscaled to ``width`` pixels."""
+
+    def __init__(
+        self,
+        *,
+        width: int | None = 320,
+        method: str = "hybrid",
+        iterations: tuple[int, ...] = (30, 20, 10),
+        depth_max_m: float = 5.0,
+        depth_diff_m: float = 0.07,
+        device: str = "CPU:0",
+    ):
+        if method not in _METHODS:
+            raise ValueError(
+                f"unknown RGB-D odometry method {method!r}; use one of {list(_METHODS)}"
+            )
+        self.width = width
+        self.method = _METHODS[method]
+        self.criteria = [_O.OdometryConvergenceCriteria(int(n)) for n in iterations]
+        self.depth_max_m = depth_max_m
+        self.depth_diff_m = depth_diff_m
+        self.device = o3d.core.Device(device)
+
+    def prepare(self, frame: Frame) -> PreparedFrame:
+        """The frame as the odometry wants it (downscaled, float images on the device)."""
+        rgb, depth, K = frame.rgb, frame.depth_m, frame.intrinsics.K
+        if self.width and frame.intrinsics.width > self.width:
+            step = frame.intrinsics.width / self.width
+            height = int(round(frame.intrinsics.height / step))
+            small = frame.intrinsics.resized(self.width, height)
+            rows = np.clip(np.round((np.arange(height) + 0.5) * step - 0.5), 0, depth.shape[0] - 1)
+            cols = np.clip(
+                np.round((np.arange(self.width) + 0.5) * step - 0.5), 0, depth.shape[1] - 1
+            )
+            depth = depth[rows.astype(int)][:, cols.astype(int)]
+            rgb = cv2.resize(rgb, (self.width, height), interpolation=cv2.INTER_AREA)
+            K = small.K
+        image = o3d.t.geometry.RGBDImage(
+            o3d.t.geometry.Image(np.ascontiguousarray(rgb, dtype=np.float32) / 255.0),
+            o3d.t.geometry.Image(np.ascontiguousarray(depth, dtype=np.float32)),
+        ).to(self.device)
+        return PreparedFrame(image, K, float((depth > 0).mean()))
+
+    def register(
+        self,
+        source: PreparedFrame,
+        target: PreparedFrame,
+        init_T_target_source: np.ndarray,
+        method: str | None = None,
+    ) -> OdometryStep | None:
+        """Register ``source`` into ``target`` from an initial guess; None where it fails.
+
+        ``method`` overrides the configured one (``hybrid``, ``intensity`` or ``depth``).
+        """
+        try:
+            result = _O.rgbd_odometry_multi_scale(
+                source.image,
+                target.image,
+                o3d.core.Tensor(target.K, device=self.device),
+                o3d.core.Tensor(init_T_target_source, device=self.device),
+                1.0,
+                self.depth_max_m,
+                self.criteria,
+                _METHODS[method] if method else self.method,
+                _O.OdometryLossParams(depth_outlier_trunc=self.depth_diff_m),
+            )
+        except RuntimeError:  # Open3D raises on a singular system: nothing to align
+            return None
+        T = result.transformation.cpu().numpy().astype(np.float64)
+        if rigidity_problem(T, tolerance=1e-3) is not None:
+            return None
+        return OdometryStep(T, float(result.fitness), float(result.inlier_rmse), "rgbd")
+
+    def information(
+        self, source: PreparedFrame, target: PreparedFrame, T_target_source: np.ndarray
+    ) -> np.ndarray:
+        """Open3D's 6x6 information matrix of a registration (its convention, see posegraph)."""
+        info = _O.compute_odometry_information_matrix(
+            source.image.depth,
+            target.image.depth,
+            o3d.core.Tensor(target.K, device=self.device),
+            o3d.core.Tensor(T_target_source, device=self.device),
+            self.depth_diff_m,
+            1.0,
+            self.depth_max_m,
+        )
+        return info.cpu().numpy().astype(np.float64)
+
+
+@dataclass(frozen=True, eq=False)
+class PreparedFrame:
+    """A frame ready for RGB-D odometry: the Open3D image, its 3x3 K, the valid-depth share."""
+
+    image: o3d.t.geometry.RGBDImage
+    K: np.ndarray
+    valid_depth: float
+
+
+def kiss_config(
+    *,
+    tuned: bool = True,
+    max_range_m: float = 5.0,
+    min_range_m: float = 0.3,
+    voxel_size_m: float = 0.1,
+    initial_threshold_m: float = 0.5,
+    min_motion_m: float = 0.02,
+):
+    """A KISS-ICP config: its own defaults (``tuned=False``) or tuned for an indoor depth camera.
+
+    KISS-ICP is LiDAR odometry: its defaults (100 m range, voxels of range/100 = 1 m, deskew,
+    a 2 m initial threshold) see a depth camera's cloud as a handful of points. ``load_config``
+    derives the voxel from the range when it loads, so the voxel is set explicitly afterwards.
+    """
+    from kiss_icp.config import load_config
+
+    config = load_config(None)
+    if tuned:
+        config.data.max_range = max_range_m
+        config.data.min_range = min_range_m
+        config.data.deskew = False
+        config.mapping.voxel_size = voxel_size_m
+        config.adaptive_threshold.initial_threshold = initial_threshold_m
+        config.adaptive_threshold.min_motion_th = min_motion_m
+    return config
+
+
+def depth_points(frame: Frame, stride: int = 4) -> np.ndarray:
+    """Nx3 float64 camera-frame points of every ``stride``-th pixel with valid depth."""
+    off = stride // 2
+    depth = frame.depth_m[off::stride, off::stride]
+    points = backproject(depth, _shifted(frame.intrinsics.K, stride, off)).reshape(-1, 3)
+    return points[points[:, 2] > 0]
+
+
+def _shifted(K: np.ndarray, stride: int, offset: int) -> np.ndarray:
+    # Pixel (i, j) of the subsampled image is pixel (stride*i + offset, ...) of the full one.
+    out = K.copy()
+    out[0, 0] /= stride
+    out[1, 1] /= stride
+    out[0, 2] = (K[0, 2] - offset) / stride
+    out[1, 2] = (K[1, 2] - offset) / stride
+    return out
+
+
+class KissOdometry:
+    """KISS-ICP on the depth points of each frame: a stream (``step``) or one pair (``pair``)."""
+
+    MIN_POINTS = 500  # below this KISS-ICP's solver can fail hard (it aborts, not raises)
+
+    def __init__(self, *, stride: int = 4, **config_kwargs):
+        self.stride = stride
+        self.config_kwargs = config_kwargs
+        self._stream = None
+
+    def _new(self):
+        from kiss_icp.kiss_icp import KissICP
+
+        return KissICP(kiss_config(**self.config_kwargs))
+
+    def step(self, frame: Frame) -> np.ndarray | None:
+        """``T_first_cur`` after registering ``frame`` into the running map; None if no depth."""
+        points = depth_points(frame, self.stride)
+        if len(points) < self.MIN_POINTS:
+            return None
+        if self._stream is None:
+            self._stream = self._new()
+        self._stream.register_frame(points, np.zeros(len(points)))
+        return np.array(self._stream.last_pose, dtype=np.float64)
+
+    def pair(self, source: Frame, target: Frame) -> OdometryStep | None:
+        """``T_target_source`` from a fresh KISS-ICP map of ``target`` alone; None if no depth."""
+        p_target, p_source = depth_points(target, self.stride), depth_points(source, self.stride)
+        if min(len(p_target), len(p_source)) < self.MIN_POINTS:
+            return None
+        kiss = self._new()
+        kiss.register_frame(p_target, np.zeros(len(p_target)))
+        kiss.register_frame(p_source, np.zeros(len(p_source)))
+        T = np.array(kiss.last_pose, dtype=np.float64)
+        if rigidity_problem(T, tolerance=1e-3) is not None:
+            return None
+        fitness, rmse = _point_fitness(
+            p_source, p_target, T, 3 * self.config_kwargs.get("voxel_size_m", 0.1)
+        )
+        return OdometryStep(T, fitness, rmse, "kiss")
+
+
+def _point_fitness(source: np.ndarray, target: np.ndarray, T: np.ndarray, max_distance: float):
+    """Open3D's fitness and inlier RMSE of ``source`` moved by ``T`` against ``target``."""
+    a = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(source))
+    b = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(target))
+    result = o3d.pipelines.registration.evaluate_registration(a, b, max_distance, T)
+    return float(result.fitness), float(result.inlier_rmse)
+
+
+class OdometryPolicy:
+    """Frame-to-frame odometry that never stops: RGB-D first, then KISS-ICP, then velocity.
+
+    ``step(frame, guess)`` returns ``T_prev_cur`` for each frame after the first. ``good_fitness``
+    is the fitness above which the constant-velocity result is taken without a second try;
+    ``min_fitness`` the least at which any registration is believed.
+    """
+
+    def __init__(
+        self,
+        rgbd: RgbdOdometry,
+        kiss: KissOdometry | None = None,
+        *,
+        good_fitness: float = 0.85,
+        min_fitness: float = 0.3,
+        min_valid_depth: float = 0.05,
+    ):
+        self.rgbd = rgbd
+        self.kiss = kiss
+        self.good_fitness = good_fitness
+        self.min_fitness = min_fitness
+        self.min_valid_depth = min_valid_depth
+        self._prev: tuple[Frame, PreparedFrame] | None = None
+        self._velocity = np.eye(4)
+
+    @property
+    def last_prepared(self) -> PreparedFrame:
+        """The prepared image of the frame last given to ``step``."""
+        return self._prev[1]
+
+    def step(self, frame: Frame, guess: np.ndarray | None = None) -> OdometryStep | None:
+        """``T_prev_cur`` of ``frame``; None for the first frame."""
+        prepared = self.rgbd.prepare(frame)
+        if self._prev is None:
+            self._prev = (frame, prepared)
+            return None
+        prev_frame, prev = self._prev
+        result = self.register(frame, prepared, prev_frame, prev, guess)
+        self._velocity = result.T_target_source
+        self._prev = (frame, prepared)
+        return result
+
+    def register(self, frame, prepared, prev_frame, prev, guess=None) -> OdometryStep:
+        """Register ``frame`` into ``prev_frame`` by the policy (see the class docstring)."""
+        tries = []
+        if min(prepared.valid_depth, prev.valid_depth) >= self.min_valid_depth:
+            start = self._velocity if guess is None else guess
+            identity = np.eye(4)
+            plan = [
+                ("rgbd", start, None),
+                ("rgbd-intensity", start, "intensity"),
+                ("rgbd-identity", identity, None),
+                ("rgbd-identity-intensity", identity, "intensity"),
+            ]
+            for name, init, method in plan:
+                step = self.rgbd.register(prepared, prev, init, method)
+                if step is not None:
+                    tries.append(
+                        OdometryStep(step.T_target_source, step.fitness, step.inlier_rmse_m, name)
+                    )
+                    if name == "rgbd" and step.fitness >= self.good_fitness:
+                        break
+        best = max(tries, key=lambda s: s.fitness, default=None)
+        if (best is None or best.fitness < self.min_fitness) and self.kiss is not None:
+            kiss = self.kiss.pair(frame, prev_frame)
+            if kiss is not None and kiss.fitness >= self.min_fitness:
+                best = kiss
+        if best is None or best.fitness < self.min_fitness:
+            fallback = self._velocity if guess is None else guess
+            return OdometryStep(fallback, 0.0, float("nan"), "velocity", lost=True)
+        return best

@@ -1,0 +1,230 @@
+"""Poses for every frame: odometry, keyframes, verified loop closures and a GTSAM pose graph.
+
+``estimate_poses`` is the thin core the mapping stage calls; it reads frames one at a time
+(keeping only small keyframe images) and returns a ``PoseEstimate``. Modes:
+
+- ``gt``: the sequence's own poses;
+- ``estimate``: from scratch (the first frame at the identity);
+- ``refine``: the given (noisy) poses are the initial values and priors, the odometry is
+  registered from their relative motion, and the same graph refines them.
+"""
+
+from __future__ import annotations
+
+from collections import Counter
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from mapping import posegraph
+from mapping.geometry import inverse
+from mapping.odometry import OdometryPolicy, PreparedFrame
+from mapping.sequence import Sequence
+
+MODES = ("gt", "estimate", "refine")
+
+
+@dataclass(frozen=True)
+class LoopSettings:
+    """Loop-closure candidates and their verification (distances in m, angles in degrees)."""
+
+    radius_m: float = 1.0
+    angle_deg: float = 40.0
+    min_gap_keyframes: int = 20
+    per_keyframe: int = 2
+    min_fitness: float = 0.6
+    max_correction_m: float = 0.75
+    point_sigma_m: float = 0.05
+
+
+@dataclass(frozen=True)
+class GraphSettings:
+    """Keyframe selection and the noise of odometry edges between keyframes."""
+
+    keyframe_translation_m: float = 0.15
+    keyframe_rotation_deg: float = 10.0
+    odometry_sigmas: tuple[float, ...] = (0.01, 0.01, 0.01, 0.02, 0.02, 0.02)
+    refine_prior_sigmas: tuple[float, ...] = (0.05, 0.05, 0.05, 0.1, 0.1, 0.1)
+    robust_kernel: str = "cauchy"
+    kernel_width: float = 1.0
+
+
+@dataclass
+class PoseEstimate:
+    """``T_world_cam`` per frame (None where none could be given) and what it took."""
+
+    poses: list[np.ndarray | None]
+    mode: str
+    keyframes: list[int] = field(default_factory=list)
+    loops_accepted: int = 0
+    loops_rejected: int = 0
+    lost_frames: list[int] = field(default_factory=list)
+    odometry_sources: dict[str, int] = field(default_factory=dict)
+    graph_log: str = ""
+
+
+def estimate_poses(
+    seq: Sequence,
+    mode: str,
+    policy: OdometryPolicy | None = None,
+    graph: GraphSettings = GraphSettings(),
+    loops: LoopSettings = LoopSettings(),
+    progress: Callable[[int, int], None] | None = None,
+) -> PoseEstimate:
+    """Poses of every frame of ``seq`` by ``mode`` (see the module docstring)."""
+    if mode not in MODES:
+        raise ValueError(f"unknown pose mode {mode!r}; use one of {', '.join(MODES)}")
+    if mode == "gt":
+        return PoseEstimate([seq.pose(i) for i in range(len(seq))], mode)
+    if policy is None:
+        raise ValueError("estimate and refine need an odometry policy")
+    odometry, keyframes, kept, sources, lost = _odometry(seq, mode, policy, graph, progress)
+    candidates = _loop_candidates(odometry, keyframes, loops)
+    edges = _odometry_edges(odometry, keyframes, graph)
+    accepted, rejected = [], 0
+    for i, j in candidates:
+        edge = _verified_loop(policy, keyframes[i], keyframes[j], kept, odometry, loops)
+        if edge is None:
+            rejected += 1
+        else:
+            accepted.append(edge)
+    priors = None
+    if mode == "refine":
+        given = [seq.pose(k) for k in keyframes]
+        priors = {
+            k: (g, graph.refine_prior_sigmas) for k, g in zip(keyframes, given) if g is not None
+        }
+    result = posegraph.optimize(
+        {k: odometry[k] for k in keyframes},
+        edges + accepted,
+        fixed=None if priors else keyframes[0],
+        priors=priors,
+        robust_kernel=graph.robust_kernel,
+        kernel_width=graph.kernel_width,
+    )
+    outliers = posegraph.outlier_loops(result, edges + accepted, threshold=5.0)
+    if outliers:  # a robust kernel bends the graph a little even for a wrong loop: drop them
+        kept = [e for e in accepted if e not in outliers]
+        rejected += len(accepted) - len(kept)
+        accepted = kept
+        result = posegraph.optimize(
+            {k: odometry[k] for k in keyframes},
+            edges + accepted,
+            fixed=None if priors else keyframes[0],
+            priors=priors,
+            robust_kernel=graph.robust_kernel,
+            kernel_width=graph.kernel_width,
+        )
+    poses = _follow_keyframes(odometry, keyframes, result.poses)
+    return PoseEstimate(
+        poses=poses,
+        mode=mode,
+        keyframes=keyframes,
+        loops_accepted=len(accepted),
+        loops_rejected=rejected,
+        lost_frames=lost,
+        odometry_sources=dict(sources),
+        graph_log=result.log_line(),
+    )
+
+
+def _odometry(seq, mode, policy, graph, progress):
+    """Chained odometry ``T_world_cam`` per frame, keyframes, their small images, sources, lost."""
+    odometry: list[np.ndarray] = []
+    keyframes: list[int] = []
+    kept: dict[int, PreparedFrame] = {}
+    sources: Counter = Counter()
+    lost: list[int] = []
+    for i, frame in enumerate(seq):
+        guess = None
+        if mode == "refine" and i > 0 and seq.pose(i) is not None and seq.pose(i - 1) is not None:
+            guess = inverse(seq.pose(i - 1)) @ seq.pose(i)
+        step = policy.step(frame, guess)
+        if step is None:
+            start = seq.pose(0) if mode == "refine" and seq.pose(0) is not None else np.eye(4)
+            odometry.append(np.array(start, dtype=np.float64))
+        else:
+            odometry.append(odometry[-1] @ step.T_target_source)
+            sources[step.source] += 1
+            if step.lost:
+                lost.append(i)
+        if not keyframes or _moved(odometry[keyframes[-1]], odometry[-1], graph):
+            keyframes.append(i)
+            kept[i] = policy.last_prepared
+        if progress:
+            progress(i + 1, len(seq))
+    return odometry, keyframes, kept, sources, lost
+
+
+def _moved(T_a: np.ndarray, T_b: np.ndarray, graph: GraphSettings) -> bool:
+    delta = inverse(T_a) @ T_b
+    angle = np.degrees(np.arccos(np.clip((np.trace(delta[:3, :3]) - 1) / 2, -1, 1)))
+    return (
+        np.linalg.norm(delta[:3, 3]) > graph.keyframe_translation_m
+        or angle > graph.keyframe_rotation_deg
+    )
+
+
+def _loop_candidates(odometry, keyframes, loops: LoopSettings) -> list[tuple[int, int]]:
+    """Pairs (later, earlier) of keyframe list positions: near in place and view, far in time."""
+    centres = np.array([odometry[k][:3, 3] for k in keyframes])
+    views = np.array([odometry[k][:3, 2] for k in keyframes])
+    out = []
+    for a in range(len(keyframes)):
+        earlier = np.arange(0, max(0, a - loops.min_gap_keyframes + 1))
+        if not len(earlier):
+            continue
+        dist = np.linalg.norm(centres[earlier] - centres[a], axis=1)
+        angle = np.degrees(np.arccos(np.clip(views[earlier] @ views[a], -1, 1)))
+        ok = earlier[(dist < loops.radius_m) & (angle < loops.angle_deg)]
+        for b in ok[np.argsort(np.linalg.norm(centres[ok] - centres[a], axis=1))][
+            : loops.per_keyframe
+        ]:
+            out.append((a, int(b)))
+    return out
+
+
+def _odometry_edges(odometry, keyframes, graph: GraphSettings) -> list[posegraph.PoseEdge]:
+    return [
+        posegraph.PoseEdge(
+            i=a,
+            j=b,
+            T_i_j=inverse(odometry[a]) @ odometry[b],
+            sigmas=graph.odometry_sigmas,
+            kind="odometry",
+        )
+        for a, b in zip(keyframes[:-1], keyframes[1:])
+    ]
+
+
+def _verified_loop(policy: OdometryPolicy, a: int, b: int, kept, odometry, loops: LoopSettings):
+    """A loop edge b -> a (``T_b_a``) if registration confirms the two keyframes overlap."""
+    prep_a, prep_b = kept[a], kept[b]
+    guess = inverse(odometry[b]) @ odometry[a]
+    best = None
+    for init, method in ((guess, None), (guess, "intensity")):
+        step = policy.rgbd.register(prep_a, prep_b, init, method)
+        if step is not None and (best is None or step.fitness > best.fitness):
+            best = step
+    if best is None or best.fitness < loops.min_fitness:
+        return None
+    correction = inverse(guess) @ best.T_target_source
+    if np.linalg.norm(correction[:3, 3]) > loops.max_correction_m:
+        return None
+    info = policy.rgbd.information(prep_a, prep_b, best.T_target_source) / loops.point_sigma_m**2
+    if np.linalg.matrix_rank(info) < 6:
+        return None
+    return posegraph.PoseEdge(i=b, j=a, T_i_j=best.T_target_source, information=info, kind="loop")
+
+
+def _follow_keyframes(odometry, keyframes, optimised: dict[int, np.ndarray]) -> list[np.ndarray]:
+    """Every frame placed relative to the keyframe before it, as odometry had it."""
+    poses = []
+    current = keyframes[0]
+    kf = set(keyframes)
+    for i, T in enumerate(odometry):
+        if i in kf:
+            current = i
+        poses.append(optimised[current] @ inverse(odometry[current]) @ T)
+    return poses

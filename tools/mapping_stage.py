@@ -1,0 +1,171 @@
+"""The mapping stage (``ssod map``): poses for every frame, the fused map, the trajectory's error.
+
+A factory builds each component from the config and hands it plain keyword arguments; ``run``
+is the shell that does the I/O. The run folder gets ``config.yaml``, ``trajectory.tum``,
+``trajectory.kitti``, ``map.ply``, ``mesh.ply``, ``trajectory.png`` and ``metrics.json``.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import yaml
+
+from mapping import imageio
+from mapping.errors import InputError
+from mapping.odometry import KissOdometry, OdometryPolicy, RgbdOdometry
+from mapping.sequence import Sequence
+from mapping.slam import GraphSettings, LoopSettings, PoseEstimate, estimate_poses
+from mapping.trajectory import evaluate, plot_trajectories, write_kitti, write_tum
+from mapping.tsdf import TsdfMap
+from tools.config import MappingConfig, SsodConfig
+
+Progress = Callable[[str, int, int], None]
+
+
+def odometry_policy(cfg: MappingConfig) -> OdometryPolicy:
+    o = cfg.odometry
+    rgbd = RgbdOdometry(
+        width=o.width,
+        method=o.method,
+        iterations=tuple(o.iterations),
+        depth_max_m=o.depth_max_m,
+        depth_diff_m=o.depth_diff_m,
+    )
+    kiss = (
+        KissOdometry(stride=o.kiss_stride, voxel_size_m=o.kiss_voxel_m) if o.kiss_fallback else None
+    )
+    return OdometryPolicy(rgbd, kiss, good_fitness=o.good_fitness, min_fitness=o.min_fitness)
+
+
+def graph_settings(cfg: MappingConfig) -> tuple[GraphSettings, LoopSettings]:
+    g = cfg.graph
+    graph = GraphSettings(
+        keyframe_translation_m=g.keyframe_translation_m,
+        keyframe_rotation_deg=g.keyframe_rotation_deg,
+        odometry_sigmas=tuple(g.odometry_sigmas),
+        refine_prior_sigmas=tuple(g.refine_prior_sigmas),
+        robust_kernel=g.robust_kernel,
+        kernel_width=g.kernel_width,
+    )
+    loops = LoopSettings(
+        radius_m=g.loop_radius_m,
+        angle_deg=g.loop_angle_deg,
+        min_gap_keyframes=g.loop_min_gap_keyframes,
+        per_keyframe=g.loops_per_keyframe,
+        min_fitness=g.loop_min_fitness,
+        max_correction_m=g.loop_max_correction_m,
+        point_sigma_m=g.loop_point_sigma_m,
+    )
+    return graph, loops
+
+
+def tsdf_map(cfg: MappingConfig) -> TsdfMap:
+    t = cfg.tsdf
+    return TsdfMap(
+        voxel_size_m=t.voxel_size_m,
+        sdf_trunc_voxels=t.sdf_trunc_voxels,
+        block_count=t.block_count,
+        depth_max_m=t.depth_max_m,
+        device=t.device,
+    )
+
+
+@dataclass
+class MappingOutcome:
+    """What the stage produced: the pose estimate, the metrics written, seconds per stage."""
+
+    estimate: PoseEstimate
+    metrics: dict
+    seconds: dict[str, float] = field(default_factory=dict)
+
+
+def run(seq: Sequence, out: Path, config: SsodConfig, progress: Progress | None = None):
+    """Poses, map and evaluation of ``seq`` into the run folder ``out``."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    cfg = config.mapping
+    imageio.atomic_write_text(out / "config.yaml", yaml.safe_dump(config.model_dump(mode="json")))
+    seconds = {}
+    started = time.perf_counter()
+    graph, loops = graph_settings(cfg)
+    estimate = estimate_poses(
+        seq,
+        cfg.poses,
+        None if cfg.poses == "gt" else odometry_policy(cfg),
+        graph,
+        loops,
+        progress=(lambda i, n: progress("poses", i, n)) if progress else None,
+    )
+    seconds["poses"] = time.perf_counter() - started
+    posed = [p for p in estimate.poses if p is not None]
+    if not posed:
+        raise InputError(seq.path, "no frame has a pose: use --poses estimate")
+    started = time.perf_counter()
+    fused = _fuse(seq, estimate.poses, cfg, progress)
+    seconds["tsdf"] = time.perf_counter() - started
+    write_tum(out / "trajectory.tum", seq.timestamps, estimate.poses)
+    if len(posed) == len(estimate.poses):
+        write_kitti(out / "trajectory.kitti", estimate.poses)
+    fused.write(out / "map.ply", out / "mesh.ply")
+    metrics = _metrics(seq, estimate, seconds, fused)
+    gt = [seq.pose(i) for i in range(len(seq))] if seq.has_poses else None
+    plot_trajectories(
+        out / "trajectory.png", estimate.poses, gt, title=f"{seq.path.name}: {cfg.poses}"
+    )
+    imageio.atomic_write_text(out / "metrics.json", json.dumps(metrics, indent=2))
+    return MappingOutcome(estimate, metrics, seconds)
+
+
+def _fuse(seq: Sequence, poses, cfg: MappingConfig, progress: Progress | None) -> TsdfMap:
+    fused = tsdf_map(cfg)
+    picks = [i for i in range(0, len(seq), cfg.tsdf.every_nth_frame) if poses[i] is not None]
+    for n, i in enumerate(picks):
+        frame = seq.frame(i)
+        fused.integrate(frame.rgb, frame.depth_m, frame.intrinsics.K, poses[i])
+        if progress:
+            progress("map", n + 1, len(picks))
+    return fused
+
+
+def _metrics(seq: Sequence, estimate: PoseEstimate, seconds: dict, fused: TsdfMap) -> dict:
+    total = sum(seconds.values())
+    mapping = {
+        "mode": estimate.mode,
+        "frames": len(seq),
+        "keyframes": len(estimate.keyframes),
+        "loops_accepted": estimate.loops_accepted,
+        "loops_rejected": estimate.loops_rejected,
+        "lost_frames": len(estimate.lost_frames),
+        "odometry_sources": estimate.odometry_sources,
+        "graph": estimate.graph_log,
+        "fps": len(seq) / total if total > 0 else None,
+        "poses_fps": len(seq) / seconds["poses"] if seconds["poses"] > 0 else None,
+        "tsdf_fps": fused.integrated_frames / seconds["tsdf"] if seconds["tsdf"] > 0 else None,
+        "seconds": seconds,
+    }
+    if seq.has_poses and estimate.mode != "gt":
+        gt = [seq.pose(i) for i in range(len(seq))]
+        m = evaluate(seq.timestamps, estimate.poses, seq.timestamps, gt)
+        mapping.update(
+            ate_rmse_m=m.ate_rmse_m,
+            ate_pct_path=m.ate_pct_path,
+            ate_pct_extent=100 * m.ate_rmse_m / m.extent_m if m.extent_m > 0 else None,
+            rpe_trans_rmse_m=m.rpe_trans_rmse_m,
+            rpe_rot_rmse_deg=m.rpe_rot_rmse_deg,
+            path_length_m=m.path_length_m,
+            extent_m=m.extent_m,
+        )
+    elif seq.has_poses:
+        mapping.update(ate_rmse_m=0.0, ate_pct_path=0.0, path_length_m=_path_length(seq))
+    return {"mapping": mapping}
+
+
+def _path_length(seq: Sequence) -> float:
+    xyz = np.array([seq.pose(i)[:3, 3] for i in range(len(seq)) if seq.pose(i) is not None])
+    return float(np.linalg.norm(np.diff(xyz, axis=0), axis=1).sum()) if len(xyz) > 1 else 0.0
