@@ -17,3 +17,7 @@ class InputError(Exception):
     def __str__(self) -> str:
         where = f"{self.path}:{self.line}" if self.line is not None else f"{self.path}"
         return f"{where}: {self.problem}"
+
+
+class InputWarning(UserWarning):
+    """Input ssod can go on with, but the user should hear about (a dropped duplicate, a gap)."""

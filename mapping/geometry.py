@@ -23,6 +23,15 @@ def rigidity_problem(T: np.ndarray, tolerance: float = RIGID_TOLERANCE) -> str |
     return None
 
 
+def orthonormalized(T: np.ndarray) -> np.ndarray:
+    """``T`` with its rotation projected onto SO(3): float32 solvers leave it slightly off."""
+    U, _, Vt = np.linalg.svd(T[:3, :3])
+    R = U @ Vt
+    if np.linalg.det(R) < 0:
+        R = U @ np.diag([1.0, 1.0, -1.0]) @ Vt
+    return make_T(R, T[:3, 3])
+
+
 def make_T(R: np.ndarray, t: np.ndarray) -> np.ndarray:
     """The 4x4 transform with rotation ``R`` (3x3) and translation ``t`` (3,)."""
     T = np.eye(4)

@@ -22,7 +22,7 @@ import numpy as np
 import open3d as o3d
 
 from mapping.frame import Frame
-from mapping.geometry import backproject, rigidity_problem
+from mapping.geometry import backproject, inverse, orthonormalized, rigidity_problem
 
 _O = o3d.t.pipelines.odometry
 _METHODS = {
@@ -120,7 +120,9 @@ class RgbdOdometry:
         T = result.transformation.cpu().numpy().astype(np.float64)
         if rigidity_problem(T, tolerance=1e-3) is not None:
             return None
-        return OdometryStep(T, float(result.fitness), float(result.inlier_rmse), "rgbd")
+        return OdometryStep(
+            orthonormalized(T), float(result.fitness), float(result.inlier_rmse), "rgbd"
+        )
 
     def information(
         self, source: PreparedFrame, target: PreparedFrame, T_target_source: np.ndarray
@@ -136,6 +138,44 @@ class RgbdOdometry:
             self.depth_max_m,
         )
         return info.cpu().numpy().astype(np.float64)
+
+
+def prepared_cloud(frame: PreparedFrame, voxel_m: float) -> o3d.geometry.PointCloud:
+    """The prepared frame's depth as a legacy cloud (camera frame), downsampled, with normals."""
+    depth = frame.image.depth.as_tensor().cpu().numpy().reshape(frame.image.depth.rows, -1)
+    points = backproject(depth, frame.K).reshape(-1, 3)
+    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points[points[:, 2] > 0]))
+    cloud = cloud.voxel_down_sample(voxel_m)
+    cloud.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=3 * voxel_m, max_nn=30))
+    return cloud
+
+
+def coarse_icp(
+    source: PreparedFrame,
+    target: PreparedFrame,
+    init_T_target_source: np.ndarray,
+    distances_m: tuple[float, ...] = (0.4, 0.2, 0.1),
+    voxel_m: float = 0.04,
+) -> tuple[np.ndarray, float]:
+    """Point-to-plane ICP of two prepared frames' depth, with shrinking correspondence gates.
+
+    Returns ``T_target_source`` and its fitness (share of source points within 2 voxels).
+
+    For loop candidates whose guess is tens of centimetres off, beyond what image alignment
+    converges from; the result is a start for it, not an answer.
+    """
+    src, tgt = prepared_cloud(source, voxel_m), prepared_cloud(target, voxel_m)
+    T = np.array(init_T_target_source, dtype=np.float64)
+    reg = o3d.pipelines.registration
+    if len(src.points) < 30 or len(tgt.points) < 30:
+        return T, 0.0
+    for distance in distances_m:
+        T = reg.registration_icp(
+            src, tgt, distance, T, reg.TransformationEstimationPointToPlane(),
+            reg.ICPConvergenceCriteria(max_iteration=30),
+        ).transformation  # fmt: skip
+    fitness = reg.evaluate_registration(src, tgt, 2 * voxel_m, T).fitness
+    return orthonormalized(np.array(T)), float(fitness)
 
 
 @dataclass(frozen=True, eq=False)
@@ -199,6 +239,7 @@ class KissOdometry:
     MIN_POINTS = 500  # below this KISS-ICP's solver can fail hard (it aborts, not raises)
 
     def __init__(self, *, stride: int = 4, **config_kwargs):
+        """``config_kwargs`` go to ``kiss_config`` (``tuned=False`` keeps KISS-ICP's defaults)."""
         self.stride = stride
         self.config_kwargs = config_kwargs
         self._stream = None
@@ -229,6 +270,7 @@ class KissOdometry:
         T = np.array(kiss.last_pose, dtype=np.float64)
         if rigidity_problem(T, tolerance=1e-3) is not None:
             return None
+        T = orthonormalized(T)
         fitness, rmse = _point_fitness(
             p_source, p_target, T, 3 * self.config_kwargs.get("voxel_size_m", 0.1)
         )
@@ -244,11 +286,14 @@ def _point_fitness(source: np.ndarray, target: np.ndarray, T: np.ndarray, max_di
 
 
 class OdometryPolicy:
-    """Frame-to-frame odometry that never stops: RGB-D first, then KISS-ICP, then velocity.
+    """Odometry that never stops: frame to keyframe, then frame to frame; RGB-D, KISS-ICP, velocity.
 
-    ``step(frame, guess)`` returns ``T_prev_cur`` for each frame after the first. ``good_fitness``
-    is the fitness above which the constant-velocity result is taken without a second try;
-    ``min_fitness`` the least at which any registration is believed.
+    ``step(frame, guess)`` returns ``T_prev_cur`` for each frame after the first. Each frame is
+    first registered to the reference keyframe (``make_reference`` sets it to the last frame
+    stepped), so drift grows per keyframe, not per frame; where that fails it is registered to
+    the previous frame. ``good_fitness`` is the fitness above which the first try is taken
+    without another; ``min_fitness`` the least at which any registration is believed;
+    ``reference_fitness`` the least at which a keyframe registration is preferred.
     """
 
     def __init__(
@@ -258,14 +303,22 @@ class OdometryPolicy:
         *,
         good_fitness: float = 0.85,
         min_fitness: float = 0.3,
+        reference_fitness: float = 0.6,
         min_valid_depth: float = 0.05,
+        max_jump_m: float = 0.08,
+        max_jump_deg: float = 8.0,
     ):
         self.rgbd = rgbd
         self.kiss = kiss
         self.good_fitness = good_fitness
         self.min_fitness = min_fitness
+        self.reference_fitness = reference_fitness
         self.min_valid_depth = min_valid_depth
+        self.max_jump_m = max_jump_m
+        self.max_jump_deg = max_jump_deg
         self._prev: tuple[Frame, PreparedFrame] | None = None
+        self._reference: tuple[Frame, PreparedFrame] | None = None
+        self._T_ref_prev = np.eye(4)
         self._velocity = np.eye(4)
 
     @property
@@ -273,44 +326,79 @@ class OdometryPolicy:
         """The prepared image of the frame last given to ``step``."""
         return self._prev[1]
 
+    def make_reference(self) -> None:
+        """Register the frames that follow to the frame last stepped (a new keyframe)."""
+        self._reference = self._prev
+        self._T_ref_prev = np.eye(4)
+
     def step(self, frame: Frame, guess: np.ndarray | None = None) -> OdometryStep | None:
         """``T_prev_cur`` of ``frame``; None for the first frame."""
         prepared = self.rgbd.prepare(frame)
         if self._prev is None:
-            self._prev = (frame, prepared)
+            self._prev = self._reference = (frame, prepared)
             return None
-        prev_frame, prev = self._prev
-        result = self.register(frame, prepared, prev_frame, prev, guess)
+        motion = self._velocity if guess is None else guess
+        result = None
+        if self._reference is not None and self._reference is not self._prev:
+            ref_frame, ref = self._reference
+            via = self.register(
+                frame, prepared, ref_frame, ref, self._T_ref_prev @ motion, fallbacks=False
+            )
+            if not via.lost and via.fitness >= self.reference_fitness:
+                T_prev_cur = orthonormalized(inverse(self._T_ref_prev) @ via.T_target_source)
+                result = OdometryStep(
+                    T_prev_cur, via.fitness, via.inlier_rmse_m, f"keyframe-{via.source}"
+                )
+        if result is None:
+            prev_frame, prev = self._prev
+            result = self.register(frame, prepared, prev_frame, prev, motion)
+        self._T_ref_prev = orthonormalized(self._T_ref_prev @ result.T_target_source)
         self._velocity = result.T_target_source
         self._prev = (frame, prepared)
         return result
 
-    def register(self, frame, prepared, prev_frame, prev, guess=None) -> OdometryStep:
-        """Register ``frame`` into ``prev_frame`` by the policy (see the class docstring)."""
+    def register(
+        self, frame, prepared, target_frame, target, start: np.ndarray, fallbacks: bool = True
+    ) -> OdometryStep:
+        """Register ``frame`` into ``target_frame`` from ``start`` (see the class docstring).
+
+        Without ``fallbacks`` only the tries from ``start`` are made: from the identity, a
+        keyframe several degrees away converges to a wrong minimum with a decent fitness.
+        """
         tries = []
-        if min(prepared.valid_depth, prev.valid_depth) >= self.min_valid_depth:
-            start = self._velocity if guess is None else guess
+        if min(prepared.valid_depth, target.valid_depth) >= self.min_valid_depth:
             identity = np.eye(4)
-            plan = [
-                ("rgbd", start, None),
-                ("rgbd-intensity", start, "intensity"),
-                ("rgbd-identity", identity, None),
-                ("rgbd-identity-intensity", identity, "intensity"),
-            ]
+            plan = [("rgbd", start, None), ("rgbd-intensity", start, "intensity")]
+            if fallbacks:
+                plan += [
+                    ("rgbd-identity", identity, None),
+                    ("rgbd-identity-intensity", identity, "intensity"),
+                ]
             for name, init, method in plan:
-                step = self.rgbd.register(prepared, prev, init, method)
-                if step is not None:
+                step = self.rgbd.register(prepared, target, init, method)
+                if step is not None and self._plausible(step.T_target_source, start):
                     tries.append(
                         OdometryStep(step.T_target_source, step.fitness, step.inlier_rmse_m, name)
                     )
                     if name == "rgbd" and step.fitness >= self.good_fitness:
                         break
         best = max(tries, key=lambda s: s.fitness, default=None)
-        if (best is None or best.fitness < self.min_fitness) and self.kiss is not None:
-            kiss = self.kiss.pair(frame, prev_frame)
-            if kiss is not None and kiss.fitness >= self.min_fitness:
+        # A base cannot jump: a result far from the predicted motion is a wrong minimum.
+        if (
+            (best is None or best.fitness < self.min_fitness)
+            and fallbacks
+            and self.kiss is not None
+        ):
+            kiss = self.kiss.pair(frame, target_frame)
+            plausible = kiss is not None and self._plausible(kiss.T_target_source, start)
+            if plausible and kiss.fitness >= self.min_fitness:
                 best = kiss
         if best is None or best.fitness < self.min_fitness:
-            fallback = self._velocity if guess is None else guess
-            return OdometryStep(fallback, 0.0, float("nan"), "velocity", lost=True)
+            return OdometryStep(start, 0.0, float("nan"), "velocity", lost=True)
         return best
+
+    def _plausible(self, T: np.ndarray, predicted: np.ndarray) -> bool:
+        """Whether ``T`` is within one frame's change of motion from the prediction."""
+        delta = inverse(predicted) @ T
+        angle = np.degrees(np.arccos(np.clip((np.trace(delta[:3, :3]) - 1) / 2, -1, 1)))
+        return bool(np.linalg.norm(delta[:3, 3]) <= self.max_jump_m and angle <= self.max_jump_deg)

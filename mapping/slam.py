@@ -5,12 +5,13 @@
 
 - ``gt``: the sequence's own poses;
 - ``estimate``: from scratch (the first frame at the identity);
-- ``refine``: the given (noisy) poses are the initial values and priors, the odometry is
-  registered from their relative motion, and the same graph refines them.
+- ``refine``: the given (noisy) poses are the initial values' anchor and priors on every
+  keyframe; odometry and loops are measured as for ``estimate`` and the same graph refines them.
 """
 
 from __future__ import annotations
 
+import time
 from collections import Counter
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -18,8 +19,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from mapping import posegraph
-from mapping.geometry import inverse
-from mapping.odometry import OdometryPolicy, PreparedFrame
+from mapping.geometry import inverse, orthonormalized
+from mapping.odometry import OdometryPolicy, PreparedFrame, coarse_icp
 from mapping.sequence import Sequence
 
 MODES = ("gt", "estimate", "refine")
@@ -34,8 +35,9 @@ class LoopSettings:
     min_gap_keyframes: int = 20
     per_keyframe: int = 2
     min_fitness: float = 0.6
+    icp_min_fitness: float = 0.5
     max_correction_m: float = 0.75
-    point_sigma_m: float = 0.05
+    point_sigma_m: float = 1.0
 
 
 @dataclass(frozen=True)
@@ -62,6 +64,7 @@ class PoseEstimate:
     lost_frames: list[int] = field(default_factory=list)
     odometry_sources: dict[str, int] = field(default_factory=dict)
     graph_log: str = ""
+    seconds: dict[str, float] = field(default_factory=dict)  # odometry, loops, graph
 
 
 def estimate_poses(
@@ -79,9 +82,13 @@ def estimate_poses(
         return PoseEstimate([seq.pose(i) for i in range(len(seq))], mode)
     if policy is None:
         raise ValueError("estimate and refine need an odometry policy")
+    clock = time.perf_counter()
     odometry, keyframes, kept, sources, lost = _odometry(seq, mode, policy, graph, progress)
+    seconds = {"odometry": time.perf_counter() - clock}
+    clock = time.perf_counter()
     candidates = _loop_candidates(odometry, keyframes, loops)
     edges = _odometry_edges(odometry, keyframes, graph)
+    edges += _local_edges(policy, keyframes, kept, odometry, loops)
     accepted, rejected = [], 0
     for i, j in candidates:
         edge = _verified_loop(policy, keyframes[i], keyframes[j], kept, odometry, loops)
@@ -89,6 +96,8 @@ def estimate_poses(
             rejected += 1
         else:
             accepted.append(edge)
+    seconds["loops"] = time.perf_counter() - clock
+    clock = time.perf_counter()
     priors = None
     if mode == "refine":
         given = [seq.pose(k) for k in keyframes]
@@ -117,6 +126,7 @@ def estimate_poses(
             kernel_width=graph.kernel_width,
         )
     poses = _follow_keyframes(odometry, keyframes, result.poses)
+    seconds["graph"] = time.perf_counter() - clock
     return PoseEstimate(
         poses=poses,
         mode=mode,
@@ -126,6 +136,7 @@ def estimate_poses(
         lost_frames=lost,
         odometry_sources=dict(sources),
         graph_log=result.log_line(),
+        seconds=seconds,
     )
 
 
@@ -137,21 +148,21 @@ def _odometry(seq, mode, policy, graph, progress):
     sources: Counter = Counter()
     lost: list[int] = []
     for i, frame in enumerate(seq):
-        guess = None
-        if mode == "refine" and i > 0 and seq.pose(i) is not None and seq.pose(i - 1) is not None:
-            guess = inverse(seq.pose(i - 1)) @ seq.pose(i)
-        step = policy.step(frame, guess)
+        # Given poses are not used as motion guesses: per-frame noise in them would only mislead
+        # the registration; they enter the graph as priors.
+        step = policy.step(frame)
         if step is None:
             start = seq.pose(0) if mode == "refine" and seq.pose(0) is not None else np.eye(4)
             odometry.append(np.array(start, dtype=np.float64))
         else:
-            odometry.append(odometry[-1] @ step.T_target_source)
+            odometry.append(orthonormalized(odometry[-1] @ step.T_target_source))
             sources[step.source] += 1
             if step.lost:
                 lost.append(i)
         if not keyframes or _moved(odometry[keyframes[-1]], odometry[-1], graph):
             keyframes.append(i)
             kept[i] = policy.last_prepared
+            policy.make_reference()
         if progress:
             progress(i + 1, len(seq))
     return odometry, keyframes, kept, sources, lost
@@ -198,17 +209,54 @@ def _odometry_edges(odometry, keyframes, graph: GraphSettings) -> list[posegraph
     ]
 
 
+def _local_edges(policy, keyframes, kept, odometry, loops: LoopSettings):
+    """Edges from each keyframe to the ones 2 and 3 before it, where registration holds.
+
+    Chained odometry is a random walk: during a turn in place, keyframes 10 degrees apart
+    still overlap with those two or three back, and tying them damps the walk.
+    """
+    out = []
+    for n, a in enumerate(keyframes):
+        for back in (2, 3):
+            if n - back < 0:
+                continue
+            b = keyframes[n - back]
+            guess = inverse(odometry[b]) @ odometry[a]
+            step = _best_registration(policy, kept[a], kept[b], guess)
+            if (
+                step is None
+                or step.fitness < loops.min_fitness
+                or not _agree(step.T_target_source, guess, 0.1, 5.0)
+            ):
+                continue
+            info = policy.rgbd.information(kept[a], kept[b], step.T_target_source)
+            if np.linalg.matrix_rank(info) < 6:
+                continue
+            out.append(
+                posegraph.PoseEdge(
+                    i=b, j=a, T_i_j=step.T_target_source, information=info / loops.point_sigma_m**2,
+                    kind="odometry", robust=True,
+                )
+            )  # fmt: skip
+    return out
+
+
 def _verified_loop(policy: OdometryPolicy, a: int, b: int, kept, odometry, loops: LoopSettings):
     """A loop edge b -> a (``T_b_a``) if registration confirms the two keyframes overlap."""
     prep_a, prep_b = kept[a], kept[b]
     guess = inverse(odometry[b]) @ odometry[a]
-    best = None
-    for init, method in ((guess, None), (guess, "intensity")):
-        step = policy.rgbd.register(prep_a, prep_b, init, method)
-        if step is not None and (best is None or step.fitness > best.fitness):
-            best = step
+    best = _best_registration(policy, prep_a, prep_b, guess)
     if best is None or best.fitness < loops.min_fitness:
-        return None
+        # Drift put the guess too far for image alignment: let the geometry pull it in first,
+        # and believe it where image alignment from there agrees (two methods, one answer).
+        start, fitness = coarse_icp(prep_a, prep_b, guess)
+        best = _best_registration(policy, prep_a, prep_b, start)
+        if (
+            best is None
+            or fitness < loops.icp_min_fitness
+            or not _agree(best.T_target_source, start)
+        ):
+            return None
     correction = inverse(guess) @ best.T_target_source
     if np.linalg.norm(correction[:3, 3]) > loops.max_correction_m:
         return None
@@ -216,6 +264,21 @@ def _verified_loop(policy: OdometryPolicy, a: int, b: int, kept, odometry, loops
     if np.linalg.matrix_rank(info) < 6:
         return None
     return posegraph.PoseEdge(i=b, j=a, T_i_j=best.T_target_source, information=info, kind="loop")
+
+
+def _agree(T_a: np.ndarray, T_b: np.ndarray, max_m: float = 0.03, max_deg: float = 2.0) -> bool:
+    delta = inverse(T_a) @ T_b
+    angle = np.degrees(np.arccos(np.clip((np.trace(delta[:3, :3]) - 1) / 2, -1, 1)))
+    return bool(np.linalg.norm(delta[:3, 3]) <= max_m and angle <= max_deg)
+
+
+def _best_registration(policy: OdometryPolicy, source, target, init):
+    best = None
+    for method in (None, "intensity"):
+        step = policy.rgbd.register(source, target, init, method)
+        if step is not None and (best is None or step.fitness > best.fitness):
+            best = step
+    return best
 
 
 def _follow_keyframes(odometry, keyframes, optimised: dict[int, np.ndarray]) -> list[np.ndarray]:

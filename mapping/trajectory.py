@@ -13,6 +13,7 @@ from pathlib import Path
 
 import numpy as np
 from evo.core import metrics, sync
+from evo.core.geometry import GeometryException
 from evo.core.trajectory import PoseTrajectory3D
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
@@ -116,7 +117,12 @@ def evaluate(
     if matched < (2 if align == "none" else 3):
         raise ValueError(f"only {matched} frames matched in time: too few to evaluate")
     if align != "none":
-        est.align(gt, correct_scale=align == "sim3")
+        try:
+            est.align(gt, correct_scale=align == "sim3")
+        except GeometryException:
+            # Positions alone cannot fix a rotation when the camera only turned in place:
+            # align the first poses instead.
+            est.align_origin(gt)
     ate = _statistics(metrics.APE(metrics.PoseRelation.translation_part), gt, est)
     rpe_t = _statistics(_rpe(metrics.PoseRelation.translation_part), gt, est)
     rpe_r = _statistics(_rpe(metrics.PoseRelation.rotation_angle_deg), gt, est)

@@ -86,6 +86,7 @@ class TsdfMap:
         self.depth_max_m = float(depth_max_m)
         self.device = open3d_device(device)
         self.integrated_frames = 0
+        self.skipped_frames = 0
         self._grid = o3d.t.geometry.VoxelBlockGrid(
             attr_names=("tsdf", "weight", "color"),
             attr_dtypes=(o3c.float32, o3c.uint16, o3c.uint16),
@@ -112,6 +113,9 @@ class TsdfMap:
         """Fuse one frame: ``rgb`` uint8 HxWx3, ``depth_m`` float32 HxW metres (0 = invalid),
         ``K`` the 3x3 pinhole matrix (pixel centres at integers), ``T_world_cam`` 4x4."""
         depth_m, K, T_world_cam = _checked_frame(rgb, depth_m, K, T_world_cam)
+        if not ((depth_m > 0) & (depth_m <= self.depth_max_m)).any():
+            self.skipped_frames += 1  # nothing to fuse; Open3D would abort on it
+            return
         depth = o3d.t.geometry.Image(o3c.Tensor(depth_m).to(self.device))
         # Float depth takes a float colour; the uint16 colour voxels store it x 255.
         colour = o3c.Tensor(np.ascontiguousarray(rgb)).to(self.device).to(o3c.float32) / 255.0

@@ -9,6 +9,7 @@ from __future__ import annotations
 import json
 import math
 import numbers
+import warnings
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
@@ -19,7 +20,7 @@ import yaml
 from mapping import imageio
 from mapping.annotations import read_avd_annotations, read_instance_map
 from mapping.camera import MODELS, CameraModel
-from mapping.errors import InputError
+from mapping.errors import InputError, InputWarning
 from mapping.frame import Intrinsics
 from mapping.geometry import T_from_xyz_quat_xyzw, interpolate_poses
 from mapping.sequence import FrameRecord, Sequence, video_adjacency
@@ -68,6 +69,7 @@ def read_tum(
     )
     if not pairs:
         raise InputError(folder / "rgb.txt", _no_pair_problem(rgb, depth, association_tolerance_s))
+    pairs = _without_repeated_times(pairs, rgb, folder / "rgb.txt")
     settings = _intrinsics_settings(folder, intrinsics_path)
     camera = _camera(folder, settings, intrinsics_override, rgb[pairs[0][0]][1])
     factor = _depth_factor(folder, depth_factor, settings)
@@ -99,6 +101,22 @@ def read_tum(
         resize_width=resize_width,
         undistort=undistort,
     )
+
+
+def _without_repeated_times(pairs, rgb, path: Path) -> list[tuple[int, int]]:
+    """The pairs with a frame whose timestamp repeats the one before it dropped, with a warning."""
+    kept = []
+    for i, j in pairs:
+        if kept and rgb[i][0] == rgb[kept[-1][0]][0]:
+            warnings.warn(
+                f"{path}:{rgb[i][2]}: timestamp {rgb[i][0]} repeats line {rgb[kept[-1][0]][2]}; "
+                "frame dropped",
+                InputWarning,
+                stacklevel=2,
+            )
+            continue
+        kept.append((i, j))
+    return kept
 
 
 def read_file_list(path: str | Path) -> list[tuple[float, Path, int]]:

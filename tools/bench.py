@@ -18,6 +18,7 @@ import numpy as np
 
 from mapping import imageio
 from mapping.readers import open_sequence
+from mapping.trajectory import evaluate
 from tools.config import SsodConfig
 from tools.synth.noise import ColourNoise, DepthNoise
 from tools.synth.world import build_world, camera_model, generate_world
@@ -27,7 +28,13 @@ TARGETS = {
     "read_fps_avd": (">=", 100.0),
     "read_fps_tum": (">=", 100.0),
     "read_peak_growth": ("<=", 1.10),
+    "map_ate_pct_path": ("<=", 1.0),
+    "map_vs_best_baseline": ("<=", 0.5),
+    "map_odometry_fps": (">=", 30.0),
+    "map_tsdf_fps": (">=", 20.0),
+    "map_fps": (">=", 10.0),
 }
+RENDER_FRAMES = 120  # frames timed for the rendering figure
 
 
 def bench_world_config(config: SsodConfig, seed: int):
@@ -84,7 +91,7 @@ def run_bench(config: SsodConfig, progress=None) -> dict:
         if progress:
             progress(f"world {seed}: rendering on one core")
         row = {"seed": seed, "frames": config.bench.frames}
-        row["render_fps_1core"] = render_fps_one_core(cfg, config.bench.frames)
+        row["render_fps_1core"] = render_fps_one_core(cfg, min(RENDER_FRAMES, config.bench.frames))
         with tempfile.TemporaryDirectory(prefix="ssod-bench-") as tmp:
             if progress:
                 progress(f"world {seed}: writing")
@@ -103,6 +110,9 @@ def run_bench(config: SsodConfig, progress=None) -> dict:
                 row[f"read_peak_mb_full_{f}"] / max(row[f"read_peak_mb_half_{f}"], 1e-9)
                 for f in ("avd", "tum")
             )
+            if progress:
+                progress(f"world {seed}: mapping and its baselines")
+            row.update(mapping_rows(open_sequence(scene), config, Path(tmp) / "run"))
         worlds.append(row)
     results = {
         "machine": {
@@ -127,3 +137,92 @@ def _summary(worlds: list[dict]) -> dict:
         met = worst >= target if op == ">=" else worst <= target
         out[key] = {"worst": worst, "target": f"{op} {target}", "met": bool(met)}
     return out
+
+
+def mapping_rows(seq, config: SsodConfig, out: Path) -> dict:
+    """ATE of the mapping stage and of the baselines on one tour, and the stage's speeds."""
+    from tools.mapping_stage import run
+
+    outcome = run(seq, out, config)
+    m = outcome.metrics["mapping"]
+    gt = [seq.pose(i) for i in range(len(seq))]
+    row = {
+        "map_ate_m": m["ate_rmse_m"],
+        "map_ate_pct_path": m["ate_pct_path"],
+        "map_path_m": m["path_length_m"],
+        "map_loops": m["loops_accepted"],
+        "map_odometry_fps": m["odometry_fps"],
+        "map_poses_fps": m["poses_fps"],
+        "map_tsdf_fps": m["tsdf_fps"],
+        "map_fps": m["fps"],
+    }
+    baselines = {
+        "kiss_default": _kiss_in_subprocess(seq.path, tuned=False),
+        "kiss_tuned": _kiss_in_subprocess(seq.path, tuned=True),
+        "rgbd_alone": rgbd_alone(seq),
+    }
+    for name, poses in baselines.items():
+        ate = (
+            None
+            if poses is None
+            else evaluate(seq.timestamps, poses, seq.timestamps, gt).ate_rmse_m
+        )
+        row[f"baseline_{name}_ate_pct_path"] = (
+            None if ate is None else 100 * ate / m["path_length_m"]
+        )
+    best = min(
+        (v for k, v in row.items() if k.startswith("baseline_") and v is not None), default=None
+    )
+    row["map_vs_best_baseline"] = None if best is None else m["ate_pct_path"] / best
+    return row
+
+
+def rgbd_alone(seq) -> list[np.ndarray]:
+    """Open3D hybrid RGB-D odometry chained frame to frame from a constant-velocity guess."""
+    from mapping.odometry import RgbdOdometry
+
+    odo = RgbdOdometry(width=config_width(seq))
+    poses, prev, velocity = [np.eye(4)], None, np.eye(4)
+    for frame in seq:
+        cur = odo.prepare(frame)
+        if prev is not None:
+            step = odo.register(cur, prev, velocity)
+            velocity = velocity if step is None else step.T_target_source
+            poses.append(poses[-1] @ velocity)
+        prev = cur
+    return poses
+
+
+def config_width(seq) -> int:
+    return min(160, seq.intrinsics.width)
+
+
+def kiss_alone(path: str, tuned: bool) -> list[np.ndarray]:
+    """KISS-ICP alone on every frame's depth points (its defaults, or tuned for depth)."""
+    from mapping.odometry import KissOdometry
+
+    seq = open_sequence(path)
+    kiss = KissOdometry(stride=4, tuned=tuned)
+    poses, last = [], np.eye(4)
+    for frame in seq:
+        T = kiss.step(frame)
+        last = last if T is None else T
+        poses.append(last)
+    return poses
+
+
+def _kiss_in_subprocess(path, tuned: bool) -> list[np.ndarray] | None:
+    """``kiss_alone`` in a child process: KISS-ICP aborts the process where its solver fails."""
+    import subprocess
+    import sys
+
+    with tempfile.TemporaryDirectory() as tmp:
+        out = Path(tmp) / "poses.npy"
+        code = (
+            "import numpy as np; from tools.bench import kiss_alone; "
+            f"np.save({str(out)!r}, np.array(kiss_alone({str(path)!r}, {tuned})))"
+        )
+        done = subprocess.run([sys.executable, "-c", code], capture_output=True, timeout=1800)
+        if done.returncode != 0 or not out.exists():
+            return None
+        return list(np.load(out))

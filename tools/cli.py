@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import sys
 import traceback
+import warnings
 from pathlib import Path
 from typing import TYPE_CHECKING, Annotated
 
@@ -244,6 +245,13 @@ def map_command(
     finally:
         bar.stop()
     m = outcome.metrics["mapping"]
+    lost = outcome.estimate.lost_frames
+    if lost:
+        errors.print(
+            f"warning: tracking lost on {len(lost)} frames (first {lost[0]}, last {lost[-1]}): "
+            "they kept the last motion; see metrics.json",
+            markup=False,
+        )
     columns = ("frames", "keyframes", "loops kept/dropped", "lost", "ATE m", "ATE %path",
                "poses s", "map s", "frames/s")  # fmt: skip
     table = Table(*columns, title=f"{escape(str(path))}: {m['mode']}")
@@ -351,9 +359,15 @@ def _figure(value: object) -> str:
     return f"{value:.2f}" if isinstance(value, float) else str(value)
 
 
+def _show_warning(message, category, filename, lineno, file=None, line=None) -> None:
+    # One line per warning, no source location: warnings here are about the user's input.
+    errors.print(f"warning: {message}", markup=False, highlight=False, soft_wrap=True)
+
+
 def main(argv: list[str] | None = None) -> None:
     """Entry point: runs the app and turns failures into one line and an exit code."""
     args = sys.argv[1:] if argv is None else argv
+    warnings.showwarning = _show_warning
     debug = "--debug" in args
     try:
         code = app(args=args, prog_name="ssod", standalone_mode=False)

@@ -163,7 +163,7 @@ class BenchConfig(Section):
     seeds: list[int] = Field(
         default_factory=lambda: [9001, 9002], description="Seeds of the benchmark worlds."
     )
-    frames: int = Field(120, ge=10, description="Frames rendered per benchmark world.")
+    frames: int = Field(300, ge=10, description="Frames of each benchmark world's robot tour.")
     out: Path = Field(Path("bench/results.json"), description="Where the results are written.")
 
 
@@ -215,7 +215,7 @@ class GraphConfig(Section):
         0.75, gt=0, description="A loop may move its keyframe at most this far from odometry."
     )
     loop_point_sigma_m: float = Field(
-        0.05, gt=0, description="Point noise that scales a loop's information matrix (m)."
+        1.0, gt=0, description="Point noise that scales a loop's information matrix (m)."
     )
 
 

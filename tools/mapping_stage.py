@@ -146,6 +146,8 @@ def _metrics(seq: Sequence, estimate: PoseEstimate, seconds: dict, fused: TsdfMa
         "graph": estimate.graph_log,
         "fps": len(seq) / total if total > 0 else None,
         "poses_fps": len(seq) / seconds["poses"] if seconds["poses"] > 0 else None,
+        "odometry_fps": _rate(len(seq), estimate.seconds.get("odometry")),
+        "pose_seconds": estimate.seconds,
         "tsdf_fps": fused.integrated_frames / seconds["tsdf"] if seconds["tsdf"] > 0 else None,
         "seconds": seconds,
     }
@@ -169,3 +171,7 @@ def _metrics(seq: Sequence, estimate: PoseEstimate, seconds: dict, fused: TsdfMa
 def _path_length(seq: Sequence) -> float:
     xyz = np.array([seq.pose(i)[:3, 3] for i in range(len(seq)) if seq.pose(i) is not None])
     return float(np.linalg.norm(np.diff(xyz, axis=0), axis=1).sum()) if len(xyz) > 1 else 0.0
+
+
+def _rate(count: int, seconds: float | None) -> float | None:
+    return count / seconds if seconds else None

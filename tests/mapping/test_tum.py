@@ -354,3 +354,21 @@ def test_errors_are_input_errors_not_crashes(tmp_path):
     (folder / "rgb.txt").write_bytes(b"\xff\xfe\x00garbage")
     with pytest.raises(InputError):
         read_tum(folder)
+
+
+def test_a_repeated_rgb_timestamp_is_dropped_with_a_warning(tmp_path):
+    from mapping.errors import InputWarning
+
+    folder = write_tum(
+        tmp_path / "seq", rgb_times=(0.0, 0.1, 0.1, 0.2), depth_times=(0.0, 0.1, 0.11, 0.2)
+    )
+    with pytest.warns(InputWarning, match=r"rgb.txt:\d+: timestamp 0.1 repeats"):
+        seq = read_tum(folder)
+    assert list(seq.timestamps) == [0.0, 0.1, 0.2]
+
+
+def test_intrinsics_that_disagree_with_the_images_are_refused(tmp_path):
+    folder = write_tum(tmp_path / "seq", intrinsics={"fx": 30.0, "fy": 30.0, "cx": 15.5, "cy": 11.5,
+                                                      "width": 64, "height": 48})  # fmt: skip
+    with pytest.raises(InputError, match="image is 32x24 but the camera is 64x48"):
+        read_tum(folder).frame(0)

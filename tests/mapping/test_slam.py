@@ -1,0 +1,59 @@
+"""Poses for a whole sequence: ground truth, estimated, refined from noisy poses."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from mapping.geometry import make_T
+from mapping.odometry import KissOdometry, OdometryPolicy, RgbdOdometry
+from mapping.readers import open_sequence
+from mapping.slam import estimate_poses
+from mapping.trajectory import evaluate
+
+
+def _policy():
+    return OdometryPolicy(RgbdOdometry(width=160), KissOdometry())
+
+
+def _ate(seq, poses):
+    gt = [seq.pose(i) for i in range(len(seq))]
+    return evaluate(seq.timestamps, poses, seq.timestamps, gt).ate_rmse_m
+
+
+def test_gt_mode_hands_back_the_sequence_poses(tiny_world):
+    seq = open_sequence(tiny_world / "grid_1")
+    est = estimate_poses(seq, "gt")
+    assert all(np.array_equal(p, seq.pose(i)) for i, p in enumerate(est.poses))
+
+
+def test_estimate_tracks_a_tour_within_tolerance(exact_world):
+    seq = open_sequence(exact_world / "trajectory_1")
+    est = estimate_poses(seq, "estimate", _policy())
+    assert len(est.poses) == len(seq) and len(est.keyframes) >= 3
+    assert np.allclose(est.poses[0], np.eye(4))  # from scratch: the first camera is the origin
+    assert _ate(seq, est.poses) < 0.03
+    assert not est.lost_frames
+    assert "pose graph" in est.graph_log
+
+
+def test_refine_pulls_noisy_poses_back(exact_world):
+    seq = open_sequence(exact_world / "trajectory_1")
+    rng = np.random.default_rng(0)
+    noisy = []
+    for r in seq.records:
+        jitter = make_T(
+            Rotation.from_rotvec(rng.normal(0, 0.02, 3)).as_matrix(), rng.normal(0, 0.03, 3)
+        )
+        noisy.append(dataclasses.replace(r, T_world_cam=r.T_world_cam @ jitter))
+    given = dataclasses.replace(seq, records=noisy)
+    est = estimate_poses(given, "refine", _policy())
+    assert _ate(seq, est.poses) < 0.5 * _ate(seq, [given.pose(i) for i in range(len(given))])
+
+
+def test_unknown_mode_is_refused(tiny_world):
+    with pytest.raises(ValueError, match="unknown pose mode"):
+        estimate_poses(open_sequence(tiny_world / "grid_1"), "magic")
