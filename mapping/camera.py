@@ -200,3 +200,19 @@ def box_border(box_xyxy, n: int) -> np.ndarray:
             np.stack([np.full_like(ys, x1), ys], 1),
         ]
     )
+
+
+def downscaled_rgbd(rgb: np.ndarray, depth_m: np.ndarray, intrinsics: Intrinsics, width: int):
+    """(rgb, depth_m, intrinsics) at ``width`` pixels (never upscaled): rgb by area averaging,
+    depth by the sample under each new pixel's centre, so no depth is made up at edges."""
+    if intrinsics.width <= width:
+        return rgb, depth_m, intrinsics
+    height = int(round(intrinsics.height * width / intrinsics.width))
+    rows = _centre_samples(intrinsics.height, height)
+    cols = _centre_samples(intrinsics.width, width)
+    small_rgb = cv2.resize(rgb, (width, height), interpolation=cv2.INTER_AREA)
+    return (
+        small_rgb,
+        np.ascontiguousarray(depth_m[rows][:, cols]),
+        intrinsics.resized(width, height),
+    )

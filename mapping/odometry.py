@@ -17,10 +17,10 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-import cv2
 import numpy as np
 import open3d as o3d
 
+from mapping.camera import downscaled_rgbd
 from mapping.frame import Frame
 from mapping.geometry import backproject, inverse, orthonormalized, rigidity_problem
 
@@ -56,7 +56,7 @@ class RgbdOdometry:
         *,
         width: int | None = 320,
         method: str = "hybrid",
-        iterations: tuple[int, ...] = (30, 20, 10),
+        iterations: tuple[int, ...] = (20, 10, 5),
         depth_max_m: float = 5.0,
         depth_diff_m: float = 0.07,
         device: str = "CPU:0",
@@ -74,18 +74,10 @@ class RgbdOdometry:
 
     def prepare(self, frame: Frame) -> PreparedFrame:
         """The frame as the odometry wants it (downscaled, float images on the device)."""
-        rgb, depth, K = frame.rgb, frame.depth_m, frame.intrinsics.K
-        if self.width and frame.intrinsics.width > self.width:
-            step = frame.intrinsics.width / self.width
-            height = int(round(frame.intrinsics.height / step))
-            small = frame.intrinsics.resized(self.width, height)
-            rows = np.clip(np.round((np.arange(height) + 0.5) * step - 0.5), 0, depth.shape[0] - 1)
-            cols = np.clip(
-                np.round((np.arange(self.width) + 0.5) * step - 0.5), 0, depth.shape[1] - 1
-            )
-            depth = depth[rows.astype(int)][:, cols.astype(int)]
-            rgb = cv2.resize(rgb, (self.width, height), interpolation=cv2.INTER_AREA)
-            K = small.K
+        rgb, depth, intrinsics = frame.rgb, frame.depth_m, frame.intrinsics
+        if self.width:
+            rgb, depth, intrinsics = downscaled_rgbd(rgb, depth, intrinsics, self.width)
+        K = intrinsics.K
         image = o3d.t.geometry.RGBDImage(
             o3d.t.geometry.Image(np.ascontiguousarray(rgb, dtype=np.float32) / 255.0),
             o3d.t.geometry.Image(np.ascontiguousarray(depth, dtype=np.float32)),

@@ -82,6 +82,8 @@ def estimate_poses(
         return PoseEstimate([seq.pose(i) for i in range(len(seq))], mode)
     if policy is None:
         raise ValueError("estimate and refine need an odometry policy")
+    if mode == "estimate" and is_grid_scan(seq):
+        return estimate_grid_poses(seq, policy, graph, progress)
     clock = time.perf_counter()
     odometry, keyframes, kept, sources, lost = _odometry(seq, mode, policy, graph, progress)
     seconds = {"odometry": time.perf_counter() - clock}
@@ -291,3 +293,150 @@ def _follow_keyframes(odometry, keyframes, optimised: dict[int, np.ndarray]) -> 
             current = i
         poses.append(optimised[current] @ inverse(odometry[current]) @ T)
     return poses
+
+
+# Nominal motion of AVD's moves (``T_prev_next`` in OpenCV camera axes, y down): a turn of
+# 30 degrees about the camera's vertical axis, or a step of ~0.45 m.
+GRID_TURN_DEG = 30.0
+GRID_STEP_M = 0.45
+
+
+def nominal_move(move: str) -> np.ndarray:
+    """``T_from_to`` a move nominally makes (a grid scan's initial guess)."""
+    turn = np.radians(GRID_TURN_DEG)
+    if move in ("rotate_ccw", "rotate_cw"):
+        angle = -turn if move == "rotate_ccw" else turn  # ccw from above = left = about -y
+        c, s = np.cos(angle), np.sin(angle)
+        return np.array([[c, 0, s, 0], [0, 1, 0, 0], [-s, 0, c, 0], [0, 0, 0, 1.0]])
+    step = {"forward": (0, 0, 1), "backward": (0, 0, -1), "left": (-1, 0, 0), "right": (1, 0, 0)}
+    if move not in step:
+        raise ValueError(f"no nominal motion for move {move!r}")
+    T = np.eye(4)
+    T[:3, 3] = np.array(step[move], dtype=np.float64) * GRID_STEP_M
+    return T
+
+
+def is_grid_scan(seq: Sequence) -> bool:
+    """Whether the view graph is AVD's move pointers (turns at positions), not frame order."""
+    return any(n.move.startswith("rotate") for links in seq.adjacency.values() for n in links)
+
+
+def estimate_grid_poses(
+    seq: Sequence,
+    policy: OdometryPolicy,
+    graph: GraphSettings = GraphSettings(),
+    progress: Callable[[int, int], None] | None = None,
+) -> PoseEstimate:
+    """Poses of a grid scan from its move pointers: every move registered from its nominal
+    motion, a spanning tree for initial values, all moves as edges of one pose graph."""
+    clock = time.perf_counter()
+    prepared = []
+    for i, frame in enumerate(seq):
+        prepared.append(policy.rgbd.prepare(frame))
+        if progress:
+            progress(i + 1, len(seq))
+    measured: dict[tuple[int, int], posegraph.PoseEdge] = {}
+    sources: Counter = Counter()
+    for a, links in seq.adjacency.items():
+        for link in links:
+            key = (min(a, link.index), max(a, link.index))
+            if key in measured:
+                continue
+            edge = _move_edge(policy, prepared, a, link.index, nominal_move(link.move), graph)
+            sources["registered" if edge.kind == "odometry" else "nominal"] += 1
+            measured[key] = edge
+    seconds = {"odometry": time.perf_counter() - clock}
+    clock = time.perf_counter()
+    registered = [e for e in measured.values() if e.kind == "odometry"]
+    initial, used = _spanning_tree_poses(len(seq), list(measured.values()))
+    nodes = sorted(initial)
+    # Nominal moves are off by the real step and turn: they only join what registration left
+    # apart, never pull on frames registration already ties together.
+    edges = registered + used
+    result = _optimised(initial, edges, nodes[0], graph)
+    # A robust kernel only tempers a wrong registration: drop the ones the solution disowns,
+    # bridge what that disconnects with nominal moves, and solve again from the first answer.
+    bad = {key for key, r in result.edge_residuals.items() if r > 5.0}
+    if bad:
+        kept = [e for e in registered if (e.i, e.j) not in bad and (e.j, e.i) not in bad]
+        nominal = [e for e in measured.values() if e.kind != "odometry"]
+        _, used = _spanning_tree_poses(len(seq), kept + nominal)
+        start = {k: result.poses[k] for k in initial}
+        result = _optimised(start, kept + used, nodes[0], graph)
+        sources["dropped"] = len(registered) - len(kept)
+    seconds["graph"] = time.perf_counter() - clock
+    poses = [result.poses.get(i) for i in range(len(seq))]
+    return PoseEstimate(
+        poses=poses,
+        mode="estimate",
+        keyframes=nodes,
+        lost_frames=[i for i in range(len(seq)) if i not in initial],
+        odometry_sources=dict(sources),
+        graph_log=result.log_line(),
+        seconds=seconds,
+    )
+
+
+def _optimised(initial, edges, fixed: int, graph: GraphSettings):
+    return posegraph.optimize(
+        initial, edges, fixed=fixed, robust_kernel=graph.robust_kernel, kernel_width=graph.kernel_width
+    )
+
+
+def _move_edge(policy: OdometryPolicy, prepared, a: int, b: int, nominal, graph: GraphSettings):
+    """The edge a -> b: registered from the nominal move, or the nominal move, loosely.
+
+    A step's true length and direction are only roughly the nominal one (the nearest position
+    within 30 degrees of the heading, 0.3-1 m away): geometry (ICP) pulls it in first and image
+    alignment must then agree with it; a turn is registered from the nominal turn directly.
+    """
+    is_turn = bool(np.allclose(nominal[:3, 3], 0.0))
+    start, icp_fitness = (
+        (nominal, 1.0) if is_turn else coarse_icp(prepared[b], prepared[a], nominal)
+    )
+    best = _best_registration(policy, prepared[b], prepared[a], start)
+    ok = (
+        best is not None
+        and best.fitness >= policy.min_fitness  # 30-degree turns overlap by half at most
+        and _agree(best.T_target_source, nominal, max_m=0.35 if is_turn else 0.8, max_deg=15.0)
+        and (is_turn or (icp_fitness >= 0.5 and _agree(best.T_target_source, start)))
+    )
+    if ok:
+        return posegraph.PoseEdge(
+            i=a, j=b, T_i_j=best.T_target_source, sigmas=graph.odometry_sigmas, kind="odometry",
+            robust=True,
+        )  # fmt: skip
+    loose = (0.1, 0.1, 0.1, 0.25, 0.25, 0.25)
+    return posegraph.PoseEdge(i=a, j=b, T_i_j=nominal, sigmas=loose, kind="loop", robust=True)
+
+
+def _spanning_tree_poses(n: int, edges: list[posegraph.PoseEdge]):
+    """Initial ``T_world_cam`` from frame 0 through registered edges, nominal moves only where
+    registration leaves frames unreached; and the nominal edges that were needed."""
+    links: dict[int, list[tuple[int, np.ndarray, posegraph.PoseEdge]]] = {}
+    for e in edges:
+        links.setdefault(e.i, []).append((e.j, e.T_i_j, e))
+        links.setdefault(e.j, []).append((e.i, inverse(e.T_i_j), e))
+    poses = {0: np.eye(4)}
+    used = []
+
+    def grow(frontier: list[int]) -> None:
+        while frontier:
+            a = frontier.pop()
+            for b, T, e in links.get(a, []):
+                if b not in poses and e.kind == "odometry":
+                    poses[b] = orthonormalized(poses[a] @ T)
+                    frontier.append(b)
+
+    grow([0])
+    while True:
+        bridge = next(
+            ((a, b, T, e) for a in list(poses) for b, T, e in links.get(a, []) if b not in poses),
+            None,
+        )
+        if bridge is None:
+            return poses, used
+        a, b, T, e = bridge
+        poses[b] = orthonormalized(poses[a] @ T)
+        used.append(e)
+        grow([b])

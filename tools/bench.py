@@ -33,6 +33,7 @@ TARGETS = {
     "map_odometry_fps": (">=", 30.0),
     "map_tsdf_fps": (">=", 20.0),
     "map_fps": (">=", 10.0),
+    "grid_ate_pct_extent": ("<=", 2.0),
 }
 RENDER_FRAMES = 120  # frames timed for the rendering figure
 
@@ -40,8 +41,9 @@ RENDER_FRAMES = 120  # frames timed for the rendering figure
 def bench_world_config(config: SsodConfig, seed: int):
     """The synth config of one benchmark world: one scan, a robot tour of ``bench.frames``."""
     synth = config.synth.model_dump()
-    synth.update(seed=seed, scans=1, captures=["trajectory"])
+    synth.update(seed=seed, scans=1, captures=["trajectory", "grid"])
     synth["trajectory"]["frames"] = config.bench.frames
+    synth["grid"]["frames"] = config.bench.frames
     synth["camera"].update(width=640, height=480)
     return type(config.synth).model_validate(synth)
 
@@ -113,6 +115,9 @@ def run_bench(config: SsodConfig, progress=None) -> dict:
             if progress:
                 progress(f"world {seed}: mapping and its baselines")
             row.update(mapping_rows(open_sequence(scene), config, Path(tmp) / "run"))
+            if progress:
+                progress(f"world {seed}: grid scan poses")
+            row.update(grid_rows(open_sequence(Path(tmp) / "world" / "grid_1"), config))
         worlds.append(row)
     results = {
         "machine": {
@@ -175,6 +180,25 @@ def mapping_rows(seq, config: SsodConfig, out: Path) -> dict:
     )
     row["map_vs_best_baseline"] = None if best is None else m["ate_pct_path"] / best
     return row
+
+
+def grid_rows(seq, config: SsodConfig) -> dict:
+    """ATE of the grid-scan poses (move pointers, nominal moves as guesses) against the extent."""
+    from mapping.slam import estimate_poses
+    from tools.mapping_stage import graph_settings, odometry_policy
+
+    started = time.perf_counter()
+    graph, _ = graph_settings(config.mapping)
+    est = estimate_poses(seq, "estimate", odometry_policy(config.mapping), graph)
+    elapsed = time.perf_counter() - started
+    gt = [seq.pose(i) for i in range(len(seq))]
+    m = evaluate(seq.timestamps, est.poses, seq.timestamps, gt)
+    return {
+        "grid_ate_m": m.ate_rmse_m,
+        "grid_extent_m": m.extent_m,
+        "grid_ate_pct_extent": 100 * m.ate_rmse_m / m.extent_m,
+        "grid_poses_fps": len(seq) / elapsed,
+    }
 
 
 def rgbd_alone(seq) -> list[np.ndarray]:

@@ -175,7 +175,7 @@ class OdometryConfig(Section):
         "hybrid", description="Open3D RGB-D odometry residual of the first try."
     )
     iterations: list[int] = Field(
-        default_factory=lambda: [30, 20, 10],
+        default_factory=lambda: [20, 10, 5],
         description="Iterations per pyramid level, coarse to fine.",
     )
     depth_max_m: float = Field(5.0, gt=0, description="Depth beyond this is ignored (m).")
@@ -228,6 +228,7 @@ class TsdfConfig(Section):
     depth_max_m: float = Field(4.0, gt=0, description="Depth fused up to this range (m).")
     device: str = Field("auto", description="auto, cpu or cuda[:N].")
     every_nth_frame: int = Field(1, ge=1, description="Fuse every n-th frame.")
+    width: int = Field(320, ge=32, le=4096, description="Width (px) frames are fused at.")
 
 
 class MappingConfig(Section):

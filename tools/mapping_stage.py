@@ -17,6 +17,7 @@ import numpy as np
 import yaml
 
 from mapping import imageio
+from mapping.camera import downscaled_rgbd
 from mapping.errors import InputError
 from mapping.odometry import KissOdometry, OdometryPolicy, RgbdOdometry
 from mapping.sequence import Sequence
@@ -127,7 +128,8 @@ def _fuse(seq: Sequence, poses, cfg: MappingConfig, progress: Progress | None) -
     picks = [i for i in range(0, len(seq), cfg.tsdf.every_nth_frame) if poses[i] is not None]
     for n, i in enumerate(picks):
         frame = seq.frame(i)
-        fused.integrate(frame.rgb, frame.depth_m, frame.intrinsics.K, poses[i])
+        rgb, depth, k = downscaled_rgbd(frame.rgb, frame.depth_m, frame.intrinsics, cfg.tsdf.width)
+        fused.integrate(rgb, depth, k.K, poses[i])
         if progress:
             progress("map", n + 1, len(picks))
     return fused

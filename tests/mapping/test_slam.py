@@ -57,3 +57,33 @@ def test_refine_pulls_noisy_poses_back(exact_world):
 def test_unknown_mode_is_refused(tiny_world):
     with pytest.raises(ValueError, match="unknown pose mode"):
         estimate_poses(open_sequence(tiny_world / "grid_1"), "magic")
+
+
+def test_nominal_moves_match_the_synthetic_grid_scan(tiny_world):
+    from mapping.geometry import inverse
+    from mapping.slam import is_grid_scan, nominal_move
+
+    seq = open_sequence(tiny_world / "grid_1")
+    assert is_grid_scan(seq) and not is_grid_scan(open_sequence(tiny_world / "trajectory_1"))
+    left = nominal_move("rotate_ccw")
+    assert left[0, 2] < 0  # turning counter-clockwise seen from above looks left (-x)
+    assert np.allclose(nominal_move("rotate_cw"), inverse(left))
+    checked = 0
+    for a, links in seq.adjacency.items():
+        for link in links:
+            if link.move.startswith("rotate"):
+                true = inverse(seq.pose(a)) @ seq.pose(link.index)
+                d = inverse(true) @ nominal_move(link.move)
+                # Within the heading jitter and the pitch: a turn about the world's vertical is
+                # not quite one about a tilted camera's own axis.
+                assert Rotation.from_matrix(d[:3, :3]).magnitude() < np.radians(8)
+                checked += 1
+    assert checked > 0
+
+
+def test_grid_scan_poses_from_move_pointers(exact_world):
+    seq = open_sequence(exact_world / "grid_1")
+    est = estimate_poses(seq, "estimate", _policy())
+    assert all(p is not None for p in est.poses)
+    assert est.odometry_sources.get("registered", 0) > len(seq) // 2
+    assert _ate(seq, est.poses) < 0.05
