@@ -378,9 +378,8 @@ def estimate_grid_poses(
 
 
 def _optimised(initial, edges, fixed: int, graph: GraphSettings):
-    return posegraph.optimize(
-        initial, edges, fixed=fixed, robust_kernel=graph.robust_kernel, kernel_width=graph.kernel_width
-    )
+    kernel, width = graph.robust_kernel, graph.kernel_width
+    return posegraph.optimize(initial, edges, fixed=fixed, robust_kernel=kernel, kernel_width=width)
 
 
 def _move_edge(policy: OdometryPolicy, prepared, a: int, b: int, nominal, graph: GraphSettings):

@@ -273,6 +273,30 @@ def map_command(
     )
 
 
+@app.command("align")
+def align_command(
+    run_a: Annotated[Path, typer.Argument(help="The reference run folder (scan A).")],
+    run_b: Annotated[Path, typer.Argument(help="The run folder to bring into A's frame.")],
+    voxel: Annotated[float, typer.Option("--voxel", help="Registration voxel (m).")] = 0.05,
+) -> None:
+    """Register scan B's map to scan A's (global registration, then ICP); records T_A_B."""
+    from tools.mapping_stage import align_runs
+
+    record = align_runs(run_a, run_b, voxel_m=voxel)
+    table = Table("fitness", "inlier RMSE m", "accepted", "error deg", "error m")
+    table.add_row(
+        f"{record['fitness']:.3f}",
+        f"{record['inlier_rmse_m']:.4f}",
+        "yes" if record["accepted"] else "NO",
+        f"{record['error_rotation_deg']:.3f}" if "error_rotation_deg" in record else "-",
+        f"{record['error_translation_m']:.4f}" if "error_translation_m" in record else "-",
+    )
+    console.print(table)
+    console.print(f"T_A_B written to {escape(str(run_a))}/alignment.json and {escape(str(run_b))}")
+    if not record["accepted"]:
+        errors.print("warning: the maps did not align well enough to trust T_A_B", markup=False)
+
+
 @app.command("info")
 def info_command(
     path: Annotated[Path, typer.Argument(help="A sequence folder (AVD scene or TUM).")],

@@ -2,7 +2,8 @@
 
 A factory builds each component from the config and hands it plain keyword arguments; ``run``
 is the shell that does the I/O. The run folder gets ``config.yaml``, ``trajectory.tum``,
-``trajectory.kitti``, ``map.ply``, ``mesh.ply``, ``trajectory.png`` and ``metrics.json``.
+``trajectory.kitti``, ``map.ply``, ``mesh.ply``, ``trajectory.png``, ``metrics.json`` and
+``map_frame.json`` (where the map's frame lies in the ground-truth world, when there is one).
 """
 
 from __future__ import annotations
@@ -115,12 +116,21 @@ def run(seq: Sequence, out: Path, config: SsodConfig, progress: Progress | None 
         write_kitti(out / "trajectory.kitti", estimate.poses)
     fused.write(out / "map.ply", out / "mesh.ply")
     metrics = _metrics(seq, estimate, seconds, fused)
+    imageio.atomic_write_text(out / "map_frame.json", json.dumps(_map_frame(seq, estimate)))
     gt = [seq.pose(i) for i in range(len(seq))] if seq.has_poses else None
     plot_trajectories(
         out / "trajectory.png", estimate.poses, gt, title=f"{seq.path.name}: {cfg.poses}"
     )
     imageio.atomic_write_text(out / "metrics.json", json.dumps(metrics, indent=2))
     return MappingOutcome(estimate, metrics, seconds)
+
+
+def _map_frame(seq: Sequence, estimate: PoseEstimate) -> dict:
+    """Where the map's frame lies in the ground truth's world (for ``ssod align``'s error)."""
+    first = next((i for i, p in enumerate(estimate.poses) if p is not None), None)
+    gt = None if first is None else seq.pose(first)
+    T = None if gt is None else (gt @ np.linalg.inv(estimate.poses[first])).tolist()
+    return {"sequence": str(seq.path), "mode": estimate.mode, "T_world_map_gt": T}
 
 
 def _fuse(seq: Sequence, poses, cfg: MappingConfig, progress: Progress | None) -> TsdfMap:
@@ -177,3 +187,43 @@ def _path_length(seq: Sequence) -> float:
 
 def _rate(count: int, seconds: float | None) -> float | None:
     return count / seconds if seconds else None
+
+
+def align_runs(run_a: Path, run_b: Path, voxel_m: float = 0.05, min_fitness: float = 0.3) -> dict:
+    """Register run B's map to run A's: ``T_A_B`` (B's map frame in A's), written to both runs
+    as ``alignment.json``; with ground truth in both, the alignment's error too."""
+    import open3d as o3d
+
+    from mapping.align import align_maps, alignment_error
+
+    clouds = []
+    for run in (run_a, run_b):
+        path = Path(run) / "map.ply"
+        if not path.is_file():
+            raise InputError(path, "no map here: run `ssod map` on this run folder first")
+        clouds.append(o3d.io.read_point_cloud(str(path)))
+    result = align_maps(clouds[1], clouds[0], voxel_m=voxel_m, min_fitness=min_fitness)
+    record = {
+        "run_a": str(run_a),
+        "run_b": str(run_b),
+        "T_A_B": result.T_target_source.tolist(),
+        "fitness": result.fitness,
+        "inlier_rmse_m": result.inlier_rmse_m,
+        "accepted": result.accepted,
+    }
+    frames = [_read_map_frame(Path(r)) for r in (run_a, run_b)]
+    if all(f is not None for f in frames):
+        true = np.linalg.inv(frames[0]) @ frames[1]
+        rotation_deg, translation_m = alignment_error(result.T_target_source, true)
+        record.update(error_rotation_deg=rotation_deg, error_translation_m=translation_m)
+    for run in (run_a, run_b):
+        imageio.atomic_write_text(Path(run) / "alignment.json", json.dumps(record, indent=2))
+    return record
+
+
+def _read_map_frame(run: Path) -> np.ndarray | None:
+    path = run / "map_frame.json"
+    if not path.is_file():
+        return None
+    T = json.loads(path.read_text()).get("T_world_map_gt")
+    return None if T is None else np.array(T, dtype=np.float64)

@@ -69,3 +69,33 @@ def test_map_goes_on_over_frames_without_depth(capsys, exact_world, tmp_path):
     m = json.loads((tmp_path / "r" / "metrics.json").read_text())["mapping"]
     assert m["lost_frames"] >= 3
     assert m["ate_rmse_m"] < 0.1
+
+
+def test_align_brings_scan_b_into_scan_a_within_2cm(capsys, tiny_world, tmp_path):
+    import open3d as o3d
+    from scipy.spatial.transform import Rotation
+
+    a, b = tmp_path / "a", tmp_path / "b"
+    assert run(capsys, "map", tiny_world / "grid_1", "--out", a, "--poses", "gt")[0] == 0
+    assert run(capsys, "map", tiny_world / "grid_2", "--out", b, "--poses", "gt")[0] == 0
+    # Put scan B's map in a frame of its own, as an estimate from scratch would be.
+    T_b_world = np.eye(4)
+    T_b_world[:3, :3] = Rotation.from_euler("zyx", [25, 2, 0], degrees=True).as_matrix()
+    T_b_world[:3, 3] = [0.8, -0.3, 0.05]
+    cloud = o3d.io.read_point_cloud(str(b / "map.ply")).transform(T_b_world)
+    o3d.io.write_point_cloud(str(b / "map.ply"), cloud)
+    frame = json.loads((b / "map_frame.json").read_text())
+    frame["T_world_map_gt"] = np.linalg.inv(T_b_world).tolist()
+    (b / "map_frame.json").write_text(json.dumps(frame))
+    code, stdout, _ = run(capsys, "align", a, b)
+    assert code == 0, stdout
+    record = json.loads((b / "alignment.json").read_text())
+    assert record == json.loads((a / "alignment.json").read_text())
+    assert record["accepted"]
+    assert record["error_translation_m"] < 0.02 and record["error_rotation_deg"] < 1.0
+
+
+def test_align_needs_maps(capsys, tmp_path):
+    (tmp_path / "a").mkdir()
+    code, _, err = run(capsys, "align", tmp_path / "a", tmp_path / "a")
+    assert code == 2 and "map.ply" in err and "ssod map" in err
