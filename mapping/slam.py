@@ -106,27 +106,15 @@ def estimate_poses(
         priors = {
             k: (g, graph.refine_prior_sigmas) for k, g in zip(keyframes, given) if g is not None
         }
-    result = posegraph.optimize(
-        {k: odometry[k] for k in keyframes},
-        edges + accepted,
-        fixed=None if priors else keyframes[0],
-        priors=priors,
-        robust_kernel=graph.robust_kernel,
-        kernel_width=graph.kernel_width,
-    )
+    initial = {k: odometry[k] for k in keyframes}
+    anchor = None if priors else keyframes[0]
+    result = _optimised(initial, edges + accepted, anchor, graph, priors)
     outliers = posegraph.outlier_loops(result, edges + accepted, threshold=5.0)
     if outliers:  # a robust kernel bends the graph a little even for a wrong loop: drop them
         kept = [e for e in accepted if e not in outliers]
         rejected += len(accepted) - len(kept)
         accepted = kept
-        result = posegraph.optimize(
-            {k: odometry[k] for k in keyframes},
-            edges + accepted,
-            fixed=None if priors else keyframes[0],
-            priors=priors,
-            robust_kernel=graph.robust_kernel,
-            kernel_width=graph.kernel_width,
-        )
+        result = _optimised(initial, edges + accepted, anchor, graph, priors)
     poses = _follow_keyframes(odometry, keyframes, result.poses)
     seconds["graph"] = time.perf_counter() - clock
     return PoseEstimate(
@@ -377,9 +365,11 @@ def estimate_grid_poses(
     )
 
 
-def _optimised(initial, edges, fixed: int, graph: GraphSettings):
+def _optimised(initial, edges, fixed: int | None, graph: GraphSettings, priors=None):
     kernel, width = graph.robust_kernel, graph.kernel_width
-    return posegraph.optimize(initial, edges, fixed=fixed, robust_kernel=kernel, kernel_width=width)
+    return posegraph.optimize(
+        initial, edges, fixed=fixed, priors=priors, robust_kernel=kernel, kernel_width=width
+    )
 
 
 def _move_edge(policy: OdometryPolicy, prepared, a: int, b: int, nominal, graph: GraphSettings):

@@ -144,23 +144,32 @@ def _synth_overrides(
 def _generate_and_show(out: Path, config: SsodConfig) -> None:
     from tools.synth.world import generate_world
 
-    # The bar starts at the first frame: a run refused up front (say, --out is taken) then prints
-    # its one error line and nothing else.
-    bar = _progress()
-    tasks: dict[str, int] = {}
-
-    def tick(scene: str, done: int, total: int) -> None:
-        if not tasks:
-            bar.start()
-        if scene not in tasks:
-            tasks[scene] = bar.add_task(scene, total=total)
-        bar.update(tasks[scene], completed=done)
+    bar, tick = _progress_ticker()
 
     try:
         summary = generate_world(out, config.synth, progress=tick)
     finally:
         bar.stop()
     _show_world(summary)
+
+
+def _progress_ticker():
+    """A progress display and its ``tick(task, done, total)``, one bar per task.
+
+    The bar starts at the first tick: a run refused up front (say, --out is taken) then prints
+    its one error line and nothing else.
+    """
+    bar = _progress()
+    tasks: dict[str, int] = {}
+
+    def tick(task: str, done: int, total: int) -> None:
+        if not tasks:
+            bar.start()
+        if task not in tasks:
+            tasks[task] = bar.add_task(task, total=total)
+        bar.update(tasks[task], completed=done)
+
+    return bar, tick
 
 
 def _progress() -> Progress:
@@ -230,15 +239,7 @@ def map_command(
     config = with_overrides(_config(), "reader", format=format, resize_width=resize_width)
     config = with_overrides(config, "mapping", poses=poses)
     seq = open_configured(path, config.reader)
-    bar = _progress()
-    tasks: dict[str, int] = {}
-
-    def tick(stage: str, done: int, total: int) -> None:
-        if not tasks:
-            bar.start()
-        if stage not in tasks:
-            tasks[stage] = bar.add_task(stage, total=total)
-        bar.update(tasks[stage], completed=done)
+    bar, tick = _progress_ticker()
 
     try:
         outcome = run(seq, out, config, progress=tick)
