@@ -19,8 +19,9 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from mapping import posegraph
+from mapping.align import align_maps
 from mapping.geometry import inverse, orthonormalized
-from mapping.odometry import OdometryPolicy, PreparedFrame, coarse_icp
+from mapping.odometry import OdometryPolicy, PreparedFrame, coarse_icp, prepared_cloud
 from mapping.sequence import Sequence
 
 MODES = ("gt", "estimate", "refine")
@@ -36,6 +37,7 @@ class LoopSettings:
     per_keyframe: int = 2
     min_fitness: float = 0.6
     icp_min_fitness: float = 0.5
+    global_attempts: int = 3
     max_correction_m: float = 0.75
     point_sigma_m: float = 1.0
 
@@ -92,8 +94,9 @@ def estimate_poses(
     edges = _odometry_edges(odometry, keyframes, graph)
     edges += _local_edges(policy, keyframes, kept, odometry, loops)
     accepted, rejected = [], 0
+    budget = [loops.global_attempts]
     for i, j in candidates:
-        edge = _verified_loop(policy, keyframes[i], keyframes[j], kept, odometry, loops)
+        edge = _verified_loop(policy, keyframes[i], keyframes[j], kept, odometry, loops, budget)
         if edge is None:
             rejected += 1
         else:
@@ -231,7 +234,9 @@ def _local_edges(policy, keyframes, kept, odometry, loops: LoopSettings):
     return out
 
 
-def _verified_loop(policy: OdometryPolicy, a: int, b: int, kept, odometry, loops: LoopSettings):
+def _verified_loop(
+    policy: OdometryPolicy, a: int, b: int, kept, odometry, loops: LoopSettings, budget: list[int]
+):
     """A loop edge b -> a (``T_b_a``) if registration confirms the two keyframes overlap."""
     prep_a, prep_b = kept[a], kept[b]
     guess = inverse(odometry[b]) @ odometry[a]
@@ -240,6 +245,11 @@ def _verified_loop(policy: OdometryPolicy, a: int, b: int, kept, odometry, loops
         # Drift put the guess too far for image alignment: let the geometry pull it in first,
         # and believe it where image alignment from there agrees (two methods, one answer).
         start, fitness = coarse_icp(prep_a, prep_b, guess)
+        if fitness < loops.icp_min_fitness and budget[0] > 0:
+            # Drift beyond ICP's reach: global registration (FPFH features, RANSAC), no guess;
+            # costly, so a few per run.
+            budget[0] -= 1
+            start, fitness = _global_start(prep_a, prep_b)
         best = _best_registration(policy, prep_a, prep_b, start)
         if (
             best is None
@@ -254,6 +264,13 @@ def _verified_loop(policy: OdometryPolicy, a: int, b: int, kept, odometry, loops
     if np.linalg.matrix_rank(info) < 6:
         return None
     return posegraph.PoseEdge(i=b, j=a, T_i_j=best.T_target_source, information=info, kind="loop")
+
+
+def _global_start(source: PreparedFrame, target: PreparedFrame, voxel_m: float = 0.05):
+    """``T_target_source`` and its fitness from global registration of two keyframes' clouds."""
+    result = align_maps(prepared_cloud(source, voxel_m / 2), prepared_cloud(target, voxel_m / 2),
+                        voxel_m=voxel_m, ransac_iterations=20_000)  # fmt: skip
+    return result.T_target_source, result.fitness
 
 
 def _agree(T_a: np.ndarray, T_b: np.ndarray, max_m: float = 0.03, max_deg: float = 2.0) -> bool:

@@ -211,6 +211,12 @@ class GraphConfig(Section):
     loop_min_gap_keyframes: int = Field(20, ge=1, description="...and this many keyframes apart.")
     loops_per_keyframe: int = Field(2, ge=0, description="Candidates tried per keyframe.")
     loop_min_fitness: float = Field(0.6, ge=0, le=1, description="Fitness that accepts a loop.")
+    loop_icp_min_fitness: float = Field(
+        0.5, ge=0, le=1, description="Fitness at which ICP's answer may seed a loop's check."
+    )
+    loop_global_attempts: int = Field(
+        3, ge=0, description="Global registrations (FPFH + RANSAC) tried per run for far loops."
+    )
     loop_max_correction_m: float = Field(
         0.75, gt=0, description="A loop may move its keyframe at most this far from odometry."
     )

@@ -61,6 +61,8 @@ def graph_settings(cfg: MappingConfig) -> tuple[GraphSettings, LoopSettings]:
         min_gap_keyframes=g.loop_min_gap_keyframes,
         per_keyframe=g.loops_per_keyframe,
         min_fitness=g.loop_min_fitness,
+        icp_min_fitness=g.loop_icp_min_fitness,
+        global_attempts=g.loop_global_attempts,
         max_correction_m=g.loop_max_correction_m,
         point_sigma_m=g.loop_point_sigma_m,
     )

@@ -87,3 +87,22 @@ def test_grid_scan_poses_from_move_pointers(exact_world):
     assert all(p is not None for p in est.poses)
     assert est.odometry_sources.get("registered", 0) > len(seq) // 2
     assert _ate(seq, est.poses) < 0.05
+
+
+def test_a_loop_far_beyond_the_guess_is_found_by_global_registration(exact_world):
+    from mapping.geometry import inverse
+    from mapping.slam import LoopSettings, _verified_loop
+
+    seq = open_sequence(exact_world / "trajectory_1")
+    policy = _policy()
+    a, b = 12, 10
+    kept = {i: policy.rgbd.prepare(seq.frame(i)) for i in (a, b)}
+    # Odometry 1 m and 23 degrees off: beyond ICP's reach from the guess.
+    drift = make_T(Rotation.from_rotvec([0, 0.4, 0]).as_matrix(), [0.9, 0.0, -0.5])
+    odometry = {a: seq.pose(a) @ drift, b: seq.pose(b)}
+    settings = LoopSettings(max_correction_m=2.0)
+    edge = _verified_loop(policy, a, b, kept, odometry, settings, budget=[1])
+    assert edge is not None and edge.kind == "loop"
+    d = inverse(inverse(seq.pose(b)) @ seq.pose(a)) @ edge.T_i_j
+    assert np.linalg.norm(d[:3, 3]) < 0.03
+    assert _verified_loop(policy, a, b, kept, odometry, settings, budget=[0]) is None
