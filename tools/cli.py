@@ -269,6 +269,8 @@ def map_command(
         f"{m['fps']:.1f}",
     )
     console.print(table)
+    if m["graph"]:
+        console.print(escape(m["graph"]))
     console.print(
         f"run folder: {escape(str(out))} (trajectory.tum, map.ply, mesh.ply, metrics.json)"
     )
