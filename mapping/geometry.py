@@ -32,6 +32,12 @@ def orthonormalized(T: np.ndarray) -> np.ndarray:
     return make_T(R, T[:3, 3])
 
 
+def motion_size(T: np.ndarray) -> tuple[float, float]:
+    """How far a rigid transform moves: (translation in metres, rotation angle in degrees)."""
+    angle = np.degrees(np.arccos(np.clip((np.trace(T[:3, :3]) - 1) / 2, -1.0, 1.0)))
+    return float(np.linalg.norm(T[:3, 3])), float(angle)
+
+
 def make_T(R: np.ndarray, t: np.ndarray) -> np.ndarray:
     """The 4x4 transform with rotation ``R`` (3x3) and translation ``t`` (3,)."""
     T = np.eye(4)

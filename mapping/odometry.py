@@ -7,10 +7,11 @@ consecutive frames, source = current, target = previous, so the result is ``T_pr
 The policy (``OdometryPolicy``) does what the measurements on the synthetic houses asked for:
 Open3D's hybrid (photometric + geometric) odometry from a constant-velocity guess is the most
 accurate, but a wrong guess (the robot stops turning, or reverses) sends it to a wrong minimum
-with a still decent fitness; a second try from the identity (and from a caller's guess, such as
-the nominal motion of a grid-scan move) is cheap and fixes that. Where photometric alignment has
-nothing to hold (bare walls, a blurred frame), KISS-ICP registers the two depth clouds; where
-both fail (no depth), the step keeps the last velocity and is flagged as lost.
+with a still decent fitness; a photometric retry, the previous frame and a try from the identity
+are cheap and fix that, and a motion no robot base could make in one frame is refused. Where
+photometric alignment has nothing to hold (bare walls, a blurred frame), KISS-ICP registers the
+two depth clouds; where both fail (no depth), the step keeps the last velocity and is flagged
+as lost.
 """
 
 from __future__ import annotations
@@ -22,7 +23,7 @@ import open3d as o3d
 
 from mapping.camera import downscaled_rgbd
 from mapping.frame import Frame
-from mapping.geometry import backproject, inverse, orthonormalized, rigidity_problem
+from mapping.geometry import backproject, inverse, motion_size, orthonormalized, rigidity_problem
 
 _O = o3d.t.pipelines.odometry
 _METHODS = {
@@ -37,8 +38,9 @@ class OdometryStep:
     """One registration: ``T_target_source`` (4x4) and how much to trust it.
 
     ``fitness`` is the share of source pixels (or points) with a correspondence; ``inlier_rmse_m``
-    their residual; ``source`` names the estimator that won (``rgbd``, ``rgbd-identity``,
-    ``rgbd-guess``, ``kiss`` or ``velocity`` when nothing registered); ``lost`` flags the last.
+    their residual; ``source`` names the estimator that won (``rgbd``, ``rgbd-intensity``,
+    ``rgbd-identity``, ``rgbd-identity-intensity``, each prefixed ``keyframe-`` when registered
+    to the keyframe, ``kiss``, or ``velocity`` when nothing registered); ``lost`` flags the last.
     """
 
     T_target_source: np.ndarray
@@ -234,6 +236,7 @@ class KissOdometry:
         """``config_kwargs`` go to ``kiss_config`` (``tuned=False`` keeps KISS-ICP's defaults)."""
         self.stride = stride
         self.config_kwargs = config_kwargs
+        self.voxel_size_m = float(kiss_config(**config_kwargs).mapping.voxel_size)
         self._stream = None
 
     def _new(self):
@@ -263,9 +266,7 @@ class KissOdometry:
         if rigidity_problem(T, tolerance=1e-3) is not None:
             return None
         T = orthonormalized(T)
-        fitness, rmse = _point_fitness(
-            p_source, p_target, T, 3 * self.config_kwargs.get("voxel_size_m", 0.1)
-        )
+        fitness, rmse = _point_fitness(p_source, p_target, T, 3 * self.voxel_size_m)
         return OdometryStep(T, fitness, rmse, "kiss")
 
 
@@ -280,7 +281,7 @@ def _point_fitness(source: np.ndarray, target: np.ndarray, T: np.ndarray, max_di
 class OdometryPolicy:
     """Odometry that never stops: frame to keyframe, then frame to frame; RGB-D, KISS-ICP, velocity.
 
-    ``step(frame, guess)`` returns ``T_prev_cur`` for each frame after the first. Each frame is
+    ``step(frame)`` returns ``T_prev_cur`` for each frame after the first. Each frame is
     first registered to the reference keyframe (``make_reference`` sets it to the last frame
     stepped), so drift grows per keyframe, not per frame; where that fails it is registered to
     the previous frame. ``good_fitness`` is the fitness above which the first try is taken
@@ -318,18 +319,24 @@ class OdometryPolicy:
         """The prepared image of the frame last given to ``step``."""
         return self._prev[1]
 
+    def reset(self) -> None:
+        """Forget the frames seen so far: the next ``step`` starts a new sequence."""
+        self._prev = self._reference = None
+        self._T_ref_prev = np.eye(4)
+        self._velocity = np.eye(4)
+
     def make_reference(self) -> None:
         """Register the frames that follow to the frame last stepped (a new keyframe)."""
         self._reference = self._prev
         self._T_ref_prev = np.eye(4)
 
-    def step(self, frame: Frame, guess: np.ndarray | None = None) -> OdometryStep | None:
+    def step(self, frame: Frame) -> OdometryStep | None:
         """``T_prev_cur`` of ``frame``; None for the first frame."""
         prepared = self.rgbd.prepare(frame)
         if self._prev is None:
             self._prev = self._reference = (frame, prepared)
             return None
-        motion = self._velocity if guess is None else guess
+        motion = self._velocity
         result = None
         if self._reference is not None and self._reference is not self._prev:
             ref_frame, ref = self._reference
@@ -391,6 +398,5 @@ class OdometryPolicy:
 
     def _plausible(self, T: np.ndarray, predicted: np.ndarray) -> bool:
         """Whether ``T`` is within one frame's change of motion from the prediction."""
-        delta = inverse(predicted) @ T
-        angle = np.degrees(np.arccos(np.clip((np.trace(delta[:3, :3]) - 1) / 2, -1, 1)))
-        return bool(np.linalg.norm(delta[:3, 3]) <= self.max_jump_m and angle <= self.max_jump_deg)
+        metres, degrees = motion_size(inverse(predicted) @ T)
+        return metres <= self.max_jump_m and degrees <= self.max_jump_deg

@@ -17,10 +17,12 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
+from evo.core.geometry import umeyama_alignment
 
 from mapping import posegraph
 from mapping.align import align_maps
-from mapping.geometry import inverse, orthonormalized
+from mapping.errors import InputError
+from mapping.geometry import inverse, motion_size, orthonormalized
 from mapping.odometry import OdometryPolicy, PreparedFrame, coarse_icp, prepared_cloud
 from mapping.sequence import Sequence
 
@@ -84,8 +86,11 @@ def estimate_poses(
         return PoseEstimate([seq.pose(i) for i in range(len(seq))], mode)
     if policy is None:
         raise ValueError("estimate and refine need an odometry policy")
-    if mode == "estimate" and is_grid_scan(seq):
-        return estimate_grid_poses(seq, policy, graph, progress)
+    if mode == "refine" and not seq.has_poses:
+        raise InputError(seq.path, "--poses refine needs given poses, and this sequence has none")
+    if is_grid_scan(seq):  # in refine mode the given poses only place the scan (see below)
+        estimate = estimate_grid_poses(seq, policy, graph, progress)
+        return estimate if mode == "estimate" else _in_given_frame(seq, estimate)
     clock = time.perf_counter()
     odometry, keyframes, kept, sources, lost = _odometry(seq, mode, policy, graph, progress)
     seconds = {"odometry": time.perf_counter() - clock}
@@ -114,9 +119,8 @@ def estimate_poses(
     result = _optimised(initial, edges + accepted, anchor, graph, priors)
     outliers = posegraph.outlier_loops(result, edges + accepted, threshold=5.0)
     if outliers:  # a robust kernel bends the graph a little even for a wrong loop: drop them
-        kept = [e for e in accepted if e not in outliers]
-        rejected += len(accepted) - len(kept)
-        accepted = kept
+        rejected += len(outliers)
+        accepted = [e for e in accepted if e not in outliers]
         result = _optimised(initial, edges + accepted, anchor, graph, priors)
     poses = _follow_keyframes(odometry, keyframes, result.poses)
     seconds["graph"] = time.perf_counter() - clock
@@ -140,12 +144,14 @@ def _odometry(seq, mode, policy, graph, progress):
     kept: dict[int, PreparedFrame] = {}
     sources: Counter = Counter()
     lost: list[int] = []
+    policy.reset()
+    given = [seq.pose(i) for i in range(len(seq))] if mode == "refine" else []
+    start = next((p for p in given if p is not None), np.eye(4))
     for i, frame in enumerate(seq):
         # Given poses are not used as motion guesses: per-frame noise in them would only mislead
         # the registration; they enter the graph as priors.
         step = policy.step(frame)
         if step is None:
-            start = seq.pose(0) if mode == "refine" and seq.pose(0) is not None else np.eye(4)
             odometry.append(np.array(start, dtype=np.float64))
         else:
             odometry.append(orthonormalized(odometry[-1] @ step.T_target_source))
@@ -245,7 +251,9 @@ def _verified_loop(
         # Drift put the guess too far for image alignment: let the geometry pull it in first,
         # and believe it where image alignment from there agrees (two methods, one answer).
         start, fitness = coarse_icp(prep_a, prep_b, guess)
-        if fitness < loops.icp_min_fitness and budget[0] > 0:
+        if fitness < loops.icp_min_fitness:
+            if budget[0] <= 0:
+                return None
             # Drift beyond ICP's reach: global registration (FPFH features, RANSAC), no guess;
             # costly, so a few per run.
             budget[0] -= 1
@@ -274,9 +282,8 @@ def _global_start(source: PreparedFrame, target: PreparedFrame, voxel_m: float =
 
 
 def _agree(T_a: np.ndarray, T_b: np.ndarray, max_m: float = 0.03, max_deg: float = 2.0) -> bool:
-    delta = inverse(T_a) @ T_b
-    angle = np.degrees(np.arccos(np.clip((np.trace(delta[:3, :3]) - 1) / 2, -1, 1)))
-    return bool(np.linalg.norm(delta[:3, 3]) <= max_m and angle <= max_deg)
+    metres, degrees = motion_size(inverse(T_a) @ T_b)
+    return metres <= max_m and degrees <= max_deg
 
 
 def _best_registration(policy: OdometryPolicy, source, target, init):
@@ -353,19 +360,24 @@ def estimate_grid_poses(
     seconds = {"odometry": time.perf_counter() - clock}
     clock = time.perf_counter()
     registered = [e for e in measured.values() if e.kind == "odometry"]
-    initial, used = _spanning_tree_poses(len(seq), list(measured.values()))
+    root = _largest_component_root(len(seq), registered)
+    initial, used = _spanning_tree_poses(root, list(measured.values()))
     nodes = sorted(initial)
     # Nominal moves are off by the real step and turn: they only join what registration left
     # apart, never pull on frames registration already ties together.
-    edges = registered + used
+    edges = [e for e in registered if e.i in initial and e.j in initial] + used
     result = _optimised(initial, edges, nodes[0], graph)
     # A robust kernel only tempers a wrong registration: drop the ones the solution disowns,
     # bridge what that disconnects with nominal moves, and solve again from the first answer.
     bad = {key for key, r in result.edge_residuals.items() if r > 5.0}
     if bad:
-        kept = [e for e in registered if (e.i, e.j) not in bad and (e.j, e.i) not in bad]
+        kept = [
+            e
+            for e in registered
+            if (e.i, e.j) not in bad and (e.j, e.i) not in bad and e.i in initial and e.j in initial
+        ]
         nominal = [e for e in measured.values() if e.kind != "odometry"]
-        _, used = _spanning_tree_poses(len(seq), kept + nominal)
+        _, used = _spanning_tree_poses(root, kept + nominal)
         start = {k: result.poses[k] for k in initial}
         result = _optimised(start, kept + used, nodes[0], graph)
         sources["dropped"] = len(registered) - len(kept)
@@ -416,14 +428,31 @@ def _move_edge(policy: OdometryPolicy, prepared, a: int, b: int, nominal, graph:
     return posegraph.PoseEdge(i=a, j=b, T_i_j=nominal, sigmas=loose, kind="loop", robust=True)
 
 
-def _spanning_tree_poses(n: int, edges: list[posegraph.PoseEdge]):
-    """Initial ``T_world_cam`` from frame 0 through registered edges, nominal moves only where
+def _largest_component_root(n: int, edges: list[posegraph.PoseEdge]) -> int:
+    """The first frame of the largest group of frames that registered edges tie together."""
+    parent = list(range(n))
+
+    def find(i: int) -> int:
+        while parent[i] != i:
+            parent[i] = parent[parent[i]]
+            i = parent[i]
+        return i
+
+    for e in edges:
+        parent[find(e.i)] = find(e.j)
+    groups = Counter(find(i) for i in range(n))
+    biggest = max(groups, key=lambda g: (groups[g], -g))
+    return min(i for i in range(n) if find(i) == biggest)
+
+
+def _spanning_tree_poses(root: int, edges: list[posegraph.PoseEdge]):
+    """Initial ``T_world_cam`` from ``root`` through registered edges, nominal moves only where
     registration leaves frames unreached; and the nominal edges that were needed."""
     links: dict[int, list[tuple[int, np.ndarray, posegraph.PoseEdge]]] = {}
     for e in edges:
         links.setdefault(e.i, []).append((e.j, e.T_i_j, e))
         links.setdefault(e.j, []).append((e.i, inverse(e.T_i_j), e))
-    poses = {0: np.eye(4)}
+    poses = {root: np.eye(4)}
     used = []
 
     def grow(frontier: list[int]) -> None:
@@ -434,7 +463,7 @@ def _spanning_tree_poses(n: int, edges: list[posegraph.PoseEdge]):
                     poses[b] = orthonormalized(poses[a] @ T)
                     frontier.append(b)
 
-    grow([0])
+    grow([root])
     while True:
         bridge = next(
             ((a, b, T, e) for a in list(poses) for b, T, e in links.get(a, []) if b not in poses),
@@ -446,3 +475,27 @@ def _spanning_tree_poses(n: int, edges: list[posegraph.PoseEdge]):
         poses[b] = orthonormalized(poses[a] @ T)
         used.append(e)
         grow([b])
+
+
+def _in_given_frame(seq: Sequence, estimate: PoseEstimate) -> PoseEstimate:
+    """A grid-scan estimate moved into the frame of the given poses (refine mode).
+
+    The moves' registrations are the measurements; the given poses, noisy, only say where the
+    scan lies: the rigid transform that best fits the estimate onto them (Umeyama on the
+    camera centres of the frames that have both).
+    """
+    pairs = [
+        (e, seq.pose(i))
+        for i, e in enumerate(estimate.poses)
+        if e is not None and seq.pose(i) is not None
+    ]
+    if len(pairs) < 3:
+        return estimate
+    P = np.array([e[:3, 3] for e, _ in pairs]).T
+    Q = np.array([g[:3, 3] for _, g in pairs]).T
+    R, t, _ = umeyama_alignment(P, Q, with_scale=False)
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = R, t
+    estimate.poses = [None if p is None else orthonormalized(T @ p) for p in estimate.poses]
+    estimate.mode = "refine"
+    return estimate

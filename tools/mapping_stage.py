@@ -116,6 +116,8 @@ def run(seq: Sequence, out: Path, config: SsodConfig, progress: Progress | None 
     write_tum(out / "trajectory.tum", seq.timestamps, estimate.poses)
     if len(posed) == len(estimate.poses):
         write_kitti(out / "trajectory.kitti", estimate.poses)
+    else:  # KITTI has no timestamps: without a pose for every frame there is no KITTI file
+        (out / "trajectory.kitti").unlink(missing_ok=True)
     fused.write(out / "map.ply", out / "mesh.ply")
     metrics = _metrics(seq, estimate, seconds, fused)
     imageio.atomic_write_text(out / "map_frame.json", json.dumps(_map_frame(seq, estimate)))
@@ -165,9 +167,8 @@ def _metrics(seq: Sequence, estimate: PoseEstimate, seconds: dict, fused: TsdfMa
         "tsdf_fps": fused.integrated_frames / seconds["tsdf"] if seconds["tsdf"] > 0 else None,
         "seconds": seconds,
     }
-    if seq.has_poses and estimate.mode != "gt":
-        gt = [seq.pose(i) for i in range(len(seq))]
-        m = evaluate(seq.timestamps, estimate.poses, seq.timestamps, gt)
+    m = _evaluated(seq, estimate) if estimate.mode != "gt" else None
+    if m is not None:
         mapping.update(
             ate_rmse_m=m.ate_rmse_m,
             ate_pct_path=m.ate_pct_path,
@@ -177,9 +178,29 @@ def _metrics(seq: Sequence, estimate: PoseEstimate, seconds: dict, fused: TsdfMa
             path_length_m=m.path_length_m,
             extent_m=m.extent_m,
         )
-    elif seq.has_poses:
+    elif seq.has_poses and estimate.mode == "gt":
         mapping.update(ate_rmse_m=0.0, ate_pct_path=0.0, path_length_m=_path_length(seq))
-    return {"mapping": mapping}
+    return {"mapping": _finite(mapping)}
+
+
+def _evaluated(seq: Sequence, estimate: PoseEstimate):
+    """The trajectory's error against the sequence's poses, or None where there is too little."""
+    if not seq.has_poses:
+        return None
+    gt = [seq.pose(i) for i in range(len(seq))]
+    try:
+        return evaluate(seq.timestamps, estimate.poses, seq.timestamps, gt)
+    except ValueError:  # fewer than 3 frames with both an estimate and a ground-truth pose
+        return None
+
+
+def _finite(value):
+    """``value`` with NaN and infinities as None: JSON has no NaN."""
+    if isinstance(value, dict):
+        return {k: _finite(v) for k, v in value.items()}
+    if isinstance(value, float) and not np.isfinite(value):
+        return None
+    return value
 
 
 def _path_length(seq: Sequence) -> float:
@@ -198,6 +219,8 @@ def align_runs(run_a: Path, run_b: Path, voxel_m: float = 0.05, min_fitness: flo
 
     from mapping.align import align_maps, alignment_error
 
+    if not voxel_m > 0:
+        raise InputError(run_b, f"--voxel must be greater than 0 m, got {voxel_m}")
     clouds = []
     for run in (run_a, run_b):
         path = Path(run) / "map.ply"
@@ -227,5 +250,8 @@ def _read_map_frame(run: Path) -> np.ndarray | None:
     path = run / "map_frame.json"
     if not path.is_file():
         return None
-    T = json.loads(path.read_text()).get("T_world_map_gt")
-    return None if T is None else np.array(T, dtype=np.float64)
+    try:
+        T = json.loads(path.read_text()).get("T_world_map_gt")
+        return None if T is None else np.array(T, dtype=np.float64).reshape(4, 4)
+    except (json.JSONDecodeError, AttributeError, ValueError, TypeError):
+        raise InputError(path, "not a map_frame.json written by ssod map") from None

@@ -106,3 +106,35 @@ def test_a_loop_far_beyond_the_guess_is_found_by_global_registration(exact_world
     d = inverse(inverse(seq.pose(b)) @ seq.pose(a)) @ edge.T_i_j
     assert np.linalg.norm(d[:3, 3]) < 0.03
     assert _verified_loop(policy, a, b, kept, odometry, settings, budget=[0]) is None
+
+
+def test_a_policy_serves_two_sequences_in_turn(exact_world):
+    seq = open_sequence(exact_world / "trajectory_1")
+    policy = _policy()
+    first = estimate_poses(seq, "estimate", policy)
+    second = estimate_poses(seq, "estimate", policy)
+    assert len(first.poses) == len(second.poses) == len(seq)
+
+
+def test_a_grid_scan_split_in_two_places_its_larger_part(tiny_world):
+    seq = open_sequence(tiny_world / "grid_1")
+    # The first position (12 views) loses every link to the other two.
+    adjacency = {
+        i: tuple(n for n in links if (i < 12) == (n.index < 12))
+        for i, links in seq.adjacency.items()
+    }
+    est = estimate_poses(dataclasses.replace(seq, adjacency=adjacency), "estimate", _policy())
+    assert all(est.poses[i] is not None for i in range(12, len(seq)))
+    assert all(est.poses[i] is None for i in range(12))
+    assert len(est.lost_frames) == 12
+
+
+def test_refine_needs_given_poses(tiny_world):
+    from mapping.errors import InputError
+
+    seq = open_sequence(tiny_world / "trajectory_1")
+    bare = dataclasses.replace(
+        seq, records=[dataclasses.replace(r, T_world_cam=None) for r in seq.records]
+    )
+    with pytest.raises(InputError, match="needs given poses"):
+        estimate_poses(bare, "refine", _policy())

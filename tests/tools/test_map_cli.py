@@ -99,3 +99,33 @@ def test_align_needs_maps(capsys, tmp_path):
     (tmp_path / "a").mkdir()
     code, _, err = run(capsys, "align", tmp_path / "a", tmp_path / "a")
     assert code == 2 and "map.ply" in err and "ssod map" in err
+
+
+def test_map_on_two_frames_writes_valid_metrics_without_an_error_figure(
+    capsys, exact_world, tmp_path
+):
+    from mapping.readers import open_sequence
+
+    scene = tmp_path / "two"
+    seq = open_sequence(exact_world / "trajectory_1", "tum")
+    scene.mkdir()
+    for name in ("rgb.txt", "depth.txt", "groundtruth.txt"):
+        lines = (exact_world / "trajectory_1" / name).read_text().splitlines()
+        data = [line for line in lines if not line.startswith("#")][:2]
+        (scene / name).write_text("\n".join(data) + "\n")
+    shutil.copy(exact_world / "trajectory_1" / "intrinsics.yaml", scene)
+    for sub in ("jpg_rgb", "high_res_depth"):
+        (scene / sub).mkdir()
+        for name in seq.names[:2]:
+            for p in (exact_world / "trajectory_1" / sub).glob(f"{name[:13]}*"):
+                shutil.copy(p, scene / sub / p.name)
+    code, stdout, _ = run(capsys, "map", scene, "--out", tmp_path / "r", "--format", "tum")
+    assert code == 0, stdout
+    text = (tmp_path / "r" / "metrics.json").read_text()
+    assert "NaN" not in text
+    assert json.loads(text)["mapping"].get("ate_rmse_m") is None
+
+
+def test_align_refuses_a_voxel_of_zero(capsys, tmp_path):
+    code, _, err = run(capsys, "align", tmp_path, tmp_path, "--voxel", "0")
+    assert code == 2 and "voxel" in err
