@@ -202,17 +202,22 @@ def box_border(box_xyxy, n: int) -> np.ndarray:
     )
 
 
-def downscaled_rgbd(rgb: np.ndarray, depth_m: np.ndarray, intrinsics: Intrinsics, width: int):
-    """(rgb, depth_m, intrinsics) at ``width`` pixels (never upscaled): rgb by area averaging,
-    depth by the sample under each new pixel's centre, so no depth is made up at edges."""
+def downscaled_depth(depth_m: np.ndarray, intrinsics: Intrinsics, width: int):
+    """(depth_m, intrinsics) at ``width`` pixels (never upscaled), each new pixel taking the
+    sample under its centre, so no depth is made up at edges."""
     if intrinsics.width <= width:
-        return rgb, depth_m, intrinsics
+        return depth_m, intrinsics
     height = int(round(intrinsics.height * width / intrinsics.width))
     rows = _centre_samples(intrinsics.height, height)
     cols = _centre_samples(intrinsics.width, width)
-    small_rgb = cv2.resize(rgb, (width, height), interpolation=cv2.INTER_AREA)
-    return (
-        small_rgb,
-        np.ascontiguousarray(depth_m[rows][:, cols]),
-        intrinsics.resized(width, height),
-    )
+    return np.ascontiguousarray(depth_m[rows][:, cols]), intrinsics.resized(width, height)
+
+
+def downscaled_rgbd(rgb: np.ndarray, depth_m: np.ndarray, intrinsics: Intrinsics, width: int):
+    """(rgb, depth_m, intrinsics) at ``width`` pixels (never upscaled): rgb by area averaging,
+    depth as ``downscaled_depth``."""
+    depth_small, small = downscaled_depth(depth_m, intrinsics, width)
+    if small is intrinsics:
+        return rgb, depth_m, intrinsics
+    rgb_small = cv2.resize(rgb, (small.width, small.height), interpolation=cv2.INTER_AREA)
+    return rgb_small, depth_small, small

@@ -21,7 +21,7 @@ from dataclasses import dataclass
 import numpy as np
 import open3d as o3d
 
-from mapping.camera import downscaled_rgbd
+from mapping.camera import downscaled_depth, downscaled_rgbd
 from mapping.frame import Frame
 from mapping.geometry import backproject, inverse, motion_size, orthonormalized, rigidity_problem
 
@@ -210,21 +210,12 @@ def kiss_config(
 
 
 def depth_points(frame: Frame, stride: int = 4) -> np.ndarray:
-    """Nx3 float64 camera-frame points of every ``stride``-th pixel with valid depth."""
-    off = stride // 2
-    depth = frame.depth_m[off::stride, off::stride]
-    points = backproject(depth, _shifted(frame.intrinsics.K, stride, off)).reshape(-1, 3)
+    """Nx3 float64 camera-frame points of the frame's depth at 1/``stride`` of its width."""
+    depth, small = downscaled_depth(
+        frame.depth_m, frame.intrinsics, frame.intrinsics.width // stride
+    )
+    points = backproject(depth, small.K).reshape(-1, 3)
     return points[points[:, 2] > 0]
-
-
-def _shifted(K: np.ndarray, stride: int, offset: int) -> np.ndarray:
-    # Pixel (i, j) of the subsampled image is pixel (stride*i + offset, ...) of the full one.
-    out = K.copy()
-    out[0, 0] /= stride
-    out[1, 1] /= stride
-    out[0, 2] = (K[0, 2] - offset) / stride
-    out[1, 2] = (K[1, 2] - offset) / stride
-    return out
 
 
 class KissOdometry:

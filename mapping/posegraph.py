@@ -166,8 +166,8 @@ class PoseGraphResult:
         )
 
 
-def unanchored_nodes(nodes: list[int], edges: list[PoseEdge], anchors: set[int]) -> list[int]:
-    """Nodes in a connected component of the graph that holds no anchored node."""
+def component_roots(nodes, edges) -> dict[int, int]:
+    """Each node's component, named by a representative node (union-find over the edges)."""
     parent = {n: n for n in nodes}
 
     def root(n: int) -> int:
@@ -178,8 +178,14 @@ def unanchored_nodes(nodes: list[int], edges: list[PoseEdge], anchors: set[int])
 
     for edge in edges:
         parent[root(edge.i)] = root(edge.j)
-    anchored_roots = {root(n) for n in anchors}
-    return sorted(n for n in nodes if root(n) not in anchored_roots)
+    return {n: root(n) for n in nodes}
+
+
+def unanchored_nodes(nodes: list[int], edges: list[PoseEdge], anchors: set[int]) -> list[int]:
+    """Nodes in a connected component of the graph that holds no anchored node."""
+    roots = component_roots(nodes, edges)
+    anchored_roots = {roots[n] for n in anchors}
+    return sorted(n for n in nodes if roots[n] not in anchored_roots)
 
 
 def optimize(

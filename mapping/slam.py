@@ -430,19 +430,12 @@ def _move_edge(policy: OdometryPolicy, prepared, a: int, b: int, nominal, graph:
 
 def _largest_component_root(n: int, edges: list[posegraph.PoseEdge]) -> int:
     """The first frame of the largest group of frames that registered edges tie together."""
-    parent = list(range(n))
-
-    def find(i: int) -> int:
-        while parent[i] != i:
-            parent[i] = parent[parent[i]]
-            i = parent[i]
-        return i
-
-    for e in edges:
-        parent[find(e.i)] = find(e.j)
-    groups = Counter(find(i) for i in range(n))
-    biggest = max(groups, key=lambda g: (groups[g], -g))
-    return min(i for i in range(n) if find(i) == biggest)
+    roots = posegraph.component_roots(range(n), edges)
+    sizes = Counter(roots.values())
+    first: dict[int, int] = {}
+    for i in range(n):
+        first.setdefault(roots[i], i)
+    return first[max(sizes, key=lambda r: (sizes[r], -first[r]))]
 
 
 def _spanning_tree_poses(root: int, edges: list[posegraph.PoseEdge]):

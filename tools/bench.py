@@ -164,7 +164,7 @@ def mapping_rows(seq, config: SsodConfig, out: Path) -> dict:
     baselines = {
         "kiss_default": _kiss_in_subprocess(seq.path, tuned=False),
         "kiss_tuned": _kiss_in_subprocess(seq.path, tuned=True),
-        "rgbd_alone": rgbd_alone(seq),
+        "rgbd_alone": rgbd_alone(seq, config.mapping.odometry.width),
     }
     for name, poses in baselines.items():
         ate = (
@@ -201,11 +201,12 @@ def grid_rows(seq, config: SsodConfig) -> dict:
     }
 
 
-def rgbd_alone(seq) -> list[np.ndarray]:
-    """Open3D hybrid RGB-D odometry chained frame to frame from a constant-velocity guess."""
+def rgbd_alone(seq, width: int) -> list[np.ndarray]:
+    """Open3D hybrid RGB-D odometry chained frame to frame from a constant-velocity guess, at
+    the width the mapping stage's odometry works at."""
     from mapping.odometry import RgbdOdometry
 
-    odo = RgbdOdometry(width=config_width(seq))
+    odo = RgbdOdometry(width=width)
     poses, prev, velocity = [np.eye(4)], None, np.eye(4)
     for frame in seq:
         cur = odo.prepare(frame)
@@ -215,10 +216,6 @@ def rgbd_alone(seq) -> list[np.ndarray]:
             poses.append(poses[-1] @ velocity)
         prev = cur
     return poses
-
-
-def config_width(seq) -> int:
-    return min(160, seq.intrinsics.width)
 
 
 def kiss_alone(path: str, tuned: bool) -> list[np.ndarray]:

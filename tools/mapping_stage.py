@@ -160,14 +160,14 @@ def _metrics(seq: Sequence, estimate: PoseEstimate, seconds: dict, fused: TsdfMa
         "lost_frames": len(estimate.lost_frames),
         "odometry_sources": estimate.odometry_sources,
         "graph": estimate.graph_log,
-        "fps": len(seq) / total if total > 0 else None,
-        "poses_fps": len(seq) / seconds["poses"] if seconds["poses"] > 0 else None,
+        "fps": _rate(len(seq), total),
+        "poses_fps": _rate(len(seq), seconds["poses"]),
         "odometry_fps": _rate(len(seq), estimate.seconds.get("odometry")),
         "pose_seconds": estimate.seconds,
-        "tsdf_fps": fused.integrated_frames / seconds["tsdf"] if seconds["tsdf"] > 0 else None,
+        "tsdf_fps": _rate(fused.integrated_frames, seconds["tsdf"]),
         "seconds": seconds,
     }
-    m = _evaluated(seq, estimate) if estimate.mode != "gt" else None
+    m = _evaluated(seq, estimate)
     if m is not None:
         mapping.update(
             ate_rmse_m=m.ate_rmse_m,
@@ -178,8 +178,6 @@ def _metrics(seq: Sequence, estimate: PoseEstimate, seconds: dict, fused: TsdfMa
             path_length_m=m.path_length_m,
             extent_m=m.extent_m,
         )
-    elif seq.has_poses and estimate.mode == "gt":
-        mapping.update(ate_rmse_m=0.0, ate_pct_path=0.0, path_length_m=_path_length(seq))
     return {"mapping": _finite(mapping)}
 
 
@@ -188,8 +186,10 @@ def _evaluated(seq: Sequence, estimate: PoseEstimate):
     if not seq.has_poses:
         return None
     gt = [seq.pose(i) for i in range(len(seq))]
+    # The given poses need no alignment to themselves: none, so their error is exactly 0.
+    align = "none" if estimate.mode == "gt" else "se3"
     try:
-        return evaluate(seq.timestamps, estimate.poses, seq.timestamps, gt)
+        return evaluate(seq.timestamps, estimate.poses, seq.timestamps, gt, align=align)
     except ValueError:  # fewer than 3 frames with both an estimate and a ground-truth pose
         return None
 
@@ -201,11 +201,6 @@ def _finite(value):
     if isinstance(value, float) and not np.isfinite(value):
         return None
     return value
-
-
-def _path_length(seq: Sequence) -> float:
-    xyz = np.array([seq.pose(i)[:3, 3] for i in range(len(seq)) if seq.pose(i) is not None])
-    return float(np.linalg.norm(np.diff(xyz, axis=0), axis=1).sum()) if len(xyz) > 1 else 0.0
 
 
 def _rate(count: int, seconds: float | None) -> float | None:

@@ -21,6 +21,7 @@ import yaml
 from mapping import imageio
 from mapping.camera import CameraModel
 from mapping.geometry import inverse, xyz_quat_xyzw_from_T
+from mapping.trajectory import write_tum
 
 DEPTH_FACTOR = 1000.0  # AVD's millimetres, declared to the TUM reader in intrinsics.yaml
 TUM_DEPTH_OFFSET_S = 0.004  # depth stamped a little after rgb, as real drivers do
@@ -141,16 +142,11 @@ class SceneWriter:
             f"{t + TUM_DEPTH_OFFSET_S:.6f} high_res_depth/{n[:13]}03.png"
             for t, n in zip(self.times, self.names)
         ]
-        gt = []
-        for t, T in zip(self.times, self.poses):
-            xyz, q = xyz_quat_xyzw_from_T(T)
-            gt.append(f"{t:.6f} " + " ".join(repr(float(v)) for v in (*xyz, *q)))
         imageio.atomic_write_text(self.folder / "rgb.txt", header + "\n".join(rgb) + "\n")
         imageio.atomic_write_text(self.folder / "depth.txt", header + "\n".join(depth) + "\n")
-        imageio.atomic_write_text(
-            self.folder / "groundtruth.txt",
-            "# timestamp tx ty tz qx qy qz qw\n" + "\n".join(gt) + "\n",
-        )
+        # The poses carry the timestamps exactly as rgb.txt does, so every frame finds its own.
+        times = [float(f"{t:.6f}") for t in self.times]
+        write_tum(self.folder / "groundtruth.txt", times, self.poses)
         k = self.camera.intrinsics
         intrinsics = {
             "width": k.width,
