@@ -57,3 +57,26 @@ def exact_world(tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("worlds") / "exact"
     generate_world(out, exact_synth_config())
     return out
+
+
+def perception_synth_config() -> SynthConfig:
+    """Two grid scans of one room at 320x240: enough boxes over the size filter to score the
+    perception stages, small enough to render in seconds."""
+    return tiny_synth_config(
+        seed=3,
+        rooms_min=1,
+        rooms_max=1,
+        instances=8,
+        captures=["grid"],
+        camera={"width": 320, "height": 240, "fx": 262.5, "fy": 262.5},
+        grid={"frames": 48, "headings": 12, "spacing_min_m": 0.3, "spacing_max_m": 0.5},
+    )
+
+
+@pytest.fixture(scope="session")
+def perception_world(tmp_path_factory) -> Path:
+    from tools.synth.world import generate_world
+
+    out = tmp_path_factory.mktemp("worlds") / "perception"
+    generate_world(out, perception_synth_config())
+    return out

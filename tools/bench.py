@@ -1,12 +1,15 @@
 """``ssod bench``: a fixed suite of benchmark worlds, what each stage costs and achieves.
 
-The worlds' seeds are the config's ``bench.seeds``, never ones used for tuning. This first form
-measures rendering and reading; later stages add their rows. Results go to ``bench.out`` as
+The worlds' seeds are the config's ``bench.seeds``, never ones used for tuning. The suite
+measures rendering, reading, mapping, proposals, association and the embedding; figures of a
+capture kind carry it after a dot (``proposals_recall_iou50.grid``), ``.gt`` marks the ground-
+truth proposals beside the default geometric ones. Results go to ``bench.out`` as
 JSON (written atomically) with each figure's target and whether it was met.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import platform
 import tempfile
@@ -17,6 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from mapping import imageio
+from mapping.errors import InputError
 from mapping.readers import open_sequence
 from mapping.trajectory import evaluate
 from tools.config import SsodConfig
@@ -34,14 +38,28 @@ TARGETS = {
     "map_tsdf_fps": (">=", 20.0),
     "map_fps": (">=", 10.0),
     "grid_ate_pct_extent": ("<=", 2.0),
+    "proposals_recall_iou50": (">=", 0.70),
+    "proposals_per_frame_max": ("<=", 100),
+    "proposals_fps": (">=", 20.0),
+    "association_gt_precision": (">=", 0.95),
+    "association_gt_recall": (">=", 0.70),
+    "association_precision_gain_vs_paper": (">", 0.0),
+    "association_f1_gap_estimated": ("<=", 0.05),
+    "association_frame_pairs_per_s_50": (">=", 100.0),
+    "embedding_retrieval_r1": (">=", 0.60),
+    "embedding_r1_vs_untrained": (">=", 2.0),
+    "embedding_train_seconds_2000": ("<=", 300.0),
 }
+KINDS = ("trajectory", "grid")
+PAPER_SWEEP = (0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7)  # IoU thresholds the paper's rule is run at
 RENDER_FRAMES = 120  # frames timed for the rendering figure
 
 
 def bench_world_config(config: SsodConfig, seed: int):
-    """The synth config of one benchmark world: one scan, a robot tour of ``bench.frames``."""
+    """The synth config of one benchmark world: two scans, each a robot tour and a grid scan
+    of ``bench.frames``."""
     synth = config.synth.model_dump()
-    synth.update(seed=seed, scans=1, captures=["trajectory", "grid"])
+    synth.update(seed=seed, scans=2, captures=["trajectory", "grid"])
     synth["trajectory"]["frames"] = config.bench.frames
     synth["grid"]["frames"] = config.bench.frames
     synth["camera"].update(width=640, height=480)
@@ -114,10 +132,14 @@ def run_bench(config: SsodConfig, progress=None) -> dict:
             )
             if progress:
                 progress(f"world {seed}: mapping and its baselines")
-            row.update(mapping_rows(open_sequence(scene), config, Path(tmp) / "run"))
+            runs = Path(tmp) / "runs"
+            row.update(mapping_rows(open_sequence(scene), config, runs / "trajectory_1"))
             if progress:
                 progress(f"world {seed}: grid scan poses")
-            row.update(grid_rows(open_sequence(Path(tmp) / "world" / "grid_1"), config))
+            grid = open_sequence(Path(tmp) / "world" / "grid_1")
+            row.update(grid_rows(grid, config, runs / "grid_1"))
+            for kind in KINDS:
+                row.update(perception_rows(Path(tmp) / "world", runs, kind, config, progress, seed))
         worlds.append(row)
     results = {
         "machine": {
@@ -133,13 +155,33 @@ def run_bench(config: SsodConfig, progress=None) -> dict:
     return results
 
 
+def target_met(key: str, value) -> bool | None:
+    """Whether ``value`` of figure ``key`` (``base.kind...``) meets its target (None: none)."""
+    rule = TARGETS.get(key.split(".")[0])
+    if rule is None or not isinstance(value, (int, float)):
+        return None
+    op, target = rule
+    return bool({">=": value >= target, ">": value > target, "<=": value <= target}[op])
+
+
 def _summary(worlds: list[dict]) -> dict:
-    """Per target: the worst value over the worlds and whether it meets the target."""
+    """Per target: the worst value over the worlds (and capture kinds, for the perception
+    figures, which come per kind as ``<key>.<kind>``) and whether it meets the target. The
+    targets hold for the default proposals; the ``.gt`` figures are reported beside them."""
     out = {}
     for key, (op, target) in TARGETS.items():
-        values = [w[key] for w in worlds]
-        worst = min(values) if op == ">=" else max(values)
-        met = worst >= target if op == ">=" else worst <= target
+        values = [
+            w[k]
+            for w in worlds
+            for k in w
+            if (k == key or k.startswith(key + ".")) and not k.endswith(".gt")
+        ]
+        values = [v for v in values if v is not None]
+        if not values:
+            out[key] = {"worst": None, "target": f"{op} {target}", "met": False}
+            continue
+        worst = min(values) if op in (">=", ">") else max(values)
+        met = {">=": worst >= target, ">": worst > target, "<=": worst <= target}[op]
         out[key] = {"worst": worst, "target": f"{op} {target}", "met": bool(met)}
     return out
 
@@ -182,23 +224,132 @@ def mapping_rows(seq, config: SsodConfig, out: Path) -> dict:
     return row
 
 
-def grid_rows(seq, config: SsodConfig) -> dict:
-    """ATE of the grid-scan poses (move pointers, nominal moves as guesses) against the extent."""
-    from mapping.slam import estimate_poses
-    from tools.mapping_stage import graph_settings, odometry_policy
+def grid_rows(seq, config: SsodConfig, out: Path) -> dict:
+    """ATE of the grid-scan poses (move pointers, nominal moves as guesses) against the extent;
+    the mapping stage's run folder is kept for the perception rows."""
+    from tools.mapping_stage import run
 
-    started = time.perf_counter()
-    graph, _ = graph_settings(config.mapping)
-    est = estimate_poses(seq, "estimate", odometry_policy(config.mapping), graph)
-    elapsed = time.perf_counter() - started
-    gt = [seq.pose(i) for i in range(len(seq))]
-    m = evaluate(seq.timestamps, est.poses, seq.timestamps, gt)
+    m = run(seq, out, config).metrics["mapping"]
     return {
-        "grid_ate_m": m.ate_rmse_m,
-        "grid_extent_m": m.extent_m,
-        "grid_ate_pct_extent": 100 * m.ate_rmse_m / m.extent_m,
-        "grid_poses_fps": len(seq) / elapsed,
+        "grid_ate_m": m["ate_rmse_m"],
+        "grid_extent_m": m["extent_m"],
+        "grid_ate_pct_extent": m["ate_pct_extent"],
+        "grid_poses_fps": m["poses_fps"],
     }
+
+
+def perception_rows(world: Path, runs: Path, kind: str, config: SsodConfig, progress, seed):
+    """Proposals, association and embedding of one capture kind, geometric and gt proposals.
+
+    Scan 1's run folder holds the mapping stage's estimated poses: association is scored with
+    them and with the ground truth; the embedder trains on the pairs from estimated poses (what
+    a user without poses gets) and scan 2 is the retrieval's query against scan 1.
+    """
+    import shutil
+
+    from tools import perception_stage as stage
+    from tools.config import with_overrides
+    from tools.runs import start_run
+
+    row = {}
+    for source in ("geometric", "gt"):
+        cfg = with_overrides(config, "perception.proposals", source=source)
+        tag = f"{kind}.{source}" if source != "geometric" else kind
+        scan1, scan2 = runs / f"{kind}_1_{source}", runs / f"{kind}_2_{source}"
+        shutil.copytree(runs / f"{kind}_1", scan1)
+        start_run(scan2, world / f"{kind}_2")
+        if progress:
+            progress(f"world {seed}: {kind} perception, {source} proposals")
+        p = stage.propose(scan1, cfg)
+        stage.propose(scan2, cfg)
+        row[f"proposals_recall_iou50.{tag}"] = p["recall_iou50"]
+        row[f"proposals_per_frame_mean.{tag}"] = p["per_frame_mean"]
+        row[f"proposals_per_frame_max.{tag}"] = p["per_frame_max"]
+        if source == "geometric":
+            row[f"proposals_fps.{tag}"] = p["fps"]
+        row.update(association_rows(scan1, cfg, tag))
+        try:
+            t = stage.train(scan1, cfg)
+        except InputError as err:  # a capture too short to associate anything
+            row[f"embedding_skipped.{tag}"] = str(err)
+            continue
+        e = stage.embed(scan2, cfg, model_path=scan1 / stage.EMBEDDER, gallery=scan1)
+        row[f"embedding_retrieval_r1.{tag}"] = e["retrieval_r1"]
+        row[f"embedding_retrieval_r1_untrained.{tag}"] = e["retrieval_r1_untrained"]
+        r1, r0 = e["retrieval_r1"], e["retrieval_r1_untrained"]
+        row[f"embedding_r1_vs_untrained.{tag}"] = r1 / r0 if r1 is not None and r0 else None
+        row[f"embedding_queries.{tag}"] = e.get("queries")
+        row[f"embedding_loss_first_last_100.{tag}"] = [t["loss_first_100"], t["loss_last_100"]]
+        row[f"embedding_steps_per_s.{tag}"] = t["steps_per_s"]
+        if t["steps"] == 2000:
+            row[f"embedding_train_seconds_2000.{tag}"] = t["train_seconds"]
+    return row
+
+
+def association_rows(run: Path, config: SsodConfig, tag: str) -> dict:
+    """The association stage's figures, the paper's rule at its threshold and over a sweep of
+    thresholds (the precision the improved rule gains at equal or better recall), and the rate
+    at about 50 proposals a frame."""
+    from perception.association import AssociationRule
+    from perception.table import PROPOSALS, ProposalTable
+    from tools import perception_stage as stage
+    from tools.runs import run_sequence
+
+    a = stage.associate_run(run, config)
+    gt, estimated = a["per_pose_source"]["gt"], a
+    row = {
+        f"association_gt_precision.{tag}": gt["precision"],
+        f"association_gt_recall.{tag}": gt["recall"],
+        f"association_gt_f1.{tag}": gt["f1"],
+        f"association_estimated_f1.{tag}": estimated["f1"],
+        f"association_estimated_precision.{tag}": estimated["precision"],
+        f"association_estimated_recall.{tag}": estimated["recall"],
+        f"association_estimated_pairs.{tag}": estimated["pairs"],
+        f"association_f1_gap_estimated.{tag}": (
+            None if gt["f1"] is None or estimated["f1"] is None else gt["f1"] - estimated["f1"]
+        ),
+        f"association_pairs.{tag}": gt["pairs"],
+    }
+    seq = run_sequence(run, config)
+    table = ProposalTable.read(run / PROPOSALS, len(seq))
+    views = stage.depth_views(
+        seq, [seq.pose(i) for i in range(len(seq))], config.perception.association.depth_width
+    )
+    sweep = []
+    for threshold in PAPER_SWEEP:
+        rule = dataclasses.replace(AssociationRule.paper(), min_iou=threshold)
+        scores = stage.associate_views(views, table, config.perception, rule).scores
+        sweep.append((threshold, scores["precision"], scores["recall"]))
+    paper = sweep[0]
+    row[f"association_paper_gt_precision.{tag}"] = paper[1]
+    row[f"association_paper_gt_recall.{tag}"] = paper[2]
+    row[f"association_paper_sweep.{tag}"] = sweep
+    # The paper's best precision at a recall no lower than the improved rule's.
+    rivals = [p for _, p, r in sweep if p is not None and r is not None and r >= gt["recall"]]
+    row[f"association_precision_gain_vs_paper.{tag}"] = (
+        gt["precision"] - max(rivals) if rivals and gt["precision"] is not None else None
+    )
+    row[f"association_frame_pairs_per_s_50.{tag}"] = pairs_per_second_at(views, table, config)
+    return row
+
+
+def pairs_per_second_at(views, table, config: SsodConfig, per_frame: int = 50) -> float:
+    """Frame pairs/s of the improved rule with ``per_frame`` random boxes in every frame."""
+    from perception.association import associate
+    from tools import perception_stage as stage
+
+    rng = np.random.default_rng(0)
+    w, h = views[0].intrinsics.width * views[0].scale, views[0].intrinsics.height * views[0].scale
+    boxes = []
+    for _ in views:
+        xy = rng.uniform(0, [w * 0.8, h * 0.8], (per_frame, 2))
+        wh = rng.uniform(w / 16, w / 4, (per_frame, 2))
+        boxes.append(np.concatenate([xy, np.minimum(xy + wh, [w, h])], 1).astype(np.float32))
+    first = np.arange(len(views)) * per_frame
+    frame_pairs = stage.candidate_pairs(views, config.perception)
+    started = time.perf_counter()
+    associate(views, boxes, first, frame_pairs, stage.association_rule(config.perception))
+    return len(frame_pairs) / (time.perf_counter() - started)
 
 
 def rgbd_alone(seq, width: int) -> list[np.ndarray]:

@@ -35,6 +35,9 @@ Examples:
   ssod info worlds/house7/grid_1              # what a sequence holds (AVD or TUM folder)
   ssod info rgbd_dataset_freiburg1_desk --fx 517.3 --fy 516.5 --cx 318.6 --cy 255.3
   ssod config > my.yaml && ssod --config my.yaml synth --out worlds/mine
+  ssod map worlds/house7/grid_1 --out runs/g1 # poses, map (then the perception stages:)
+  ssod propose runs/g1 && ssod associate runs/g1 && ssod train runs/g1 && ssod embed runs/g1
+  ssod embed runs/g2 --model runs/g1/embedder.pt --gallery runs/g1   # retrieval R@1
   ssod bench                                  # the benchmark suite -> bench/results.json
 """
 
@@ -149,7 +152,7 @@ def _generate_and_show(out: Path, config: SsodConfig) -> None:
     try:
         summary = generate_world(out, config.synth, progress=tick)
     finally:
-        bar.stop()
+        _stop(bar)
     _show_world(summary)
 
 
@@ -162,14 +165,20 @@ def _progress_ticker():
     bar = _progress()
     tasks: dict[str, int] = {}
 
-    def tick(task: str, done: int, total: int) -> None:
+    def tick(task: str, done: int, total: int, note: str = "") -> None:
         if not tasks:
             bar.start()
         if task not in tasks:
-            tasks[task] = bar.add_task(task, total=total)
-        bar.update(tasks[task], completed=done)
+            tasks[task] = bar.add_task(task, total=total, note="")
+        bar.update(tasks[task], completed=done, note=note)
 
     return bar, tick
+
+
+def _stop(bar: Progress) -> None:
+    # A bar never started would still print an empty line, ahead of a one-line error.
+    if bar.live.is_started:
+        bar.stop()
 
 
 def _progress() -> Progress:
@@ -178,6 +187,7 @@ def _progress() -> Progress:
         BarColumn(),
         MofNCompleteColumn(),
         TimeElapsedColumn(),
+        TextColumn("{task.fields[note]}"),
         console=errors,
         transient=False,
     )
@@ -244,7 +254,7 @@ def map_command(
     try:
         outcome = run(seq, out, config, progress=tick)
     finally:
-        bar.stop()
+        _stop(bar)
     m = outcome.metrics["mapping"]
     lost = outcome.estimate.lost_frames
     if lost:
@@ -274,6 +284,103 @@ def map_command(
     console.print(
         f"run folder: {escape(str(out))} (trajectory.tum, map.ply, mesh.ply, metrics.json)"
     )
+
+
+def _run_stage(stage, *args, **kwargs):
+    """Run a stage with a progress display, stopping the display however the stage ends."""
+    bar, tick = _progress_ticker()
+    try:
+        return stage(*args, progress=tick, **kwargs)
+    finally:
+        _stop(bar)
+
+
+def _show_figures(title: str, figures: dict) -> None:
+    table = Table("figure", "value", title=title)
+    for key, value in figures.items():
+        if not isinstance(value, dict):
+            table.add_row(key, escape(_figure(value)))
+    console.print(table)
+
+
+@app.command("propose")
+def propose_command(
+    run: Annotated[Path, typer.Argument(help="A run folder (from `ssod map`, or new).")],
+    sequence: Annotated[
+        Path | None, typer.Option("--sequence", help="Start the run folder on this sequence.")
+    ] = None,
+    source: Annotated[
+        str | None, typer.Option("--source", help="geometric (default), rpn or gt.")
+    ] = None,
+) -> None:
+    """Class-agnostic proposals of every frame -> proposals.csv (recall against annotations)."""
+    from tools.perception_stage import propose
+    from tools.runs import start_run
+    from tools.seqinfo import open_configured
+
+    config = with_overrides(_config(), "perception.proposals", source=source)
+    if sequence is not None:
+        open_configured(sequence, config.reader)  # a bad sequence fails before any file is made
+        start_run(run, sequence)
+    figures = _run_stage(propose, run, config)
+    _show_figures(f"{escape(str(run))}: proposals", figures)
+
+
+@app.command("associate")
+def associate_command(
+    run: Annotated[Path, typer.Argument(help="A run folder with proposals.csv.")],
+    rule: Annotated[str | None, typer.Option("--rule", help="improved (default) or paper.")] = None,
+) -> None:
+    """Proposals associated across frames by depth and poses -> pairs.csv (scored per pose
+    source where the sequence has annotations)."""
+    from tools.perception_stage import associate_run
+
+    config = with_overrides(_config(), "perception.association", rule=rule)
+    figures = _run_stage(associate_run, run, config)
+    table = Table("poses", "rule", "pairs", "precision", "recall", "F1", "frame pairs/s")
+    for name, f in figures["per_pose_source"].items():
+        table.add_row(
+            name,
+            f["rule"],
+            str(f["pairs"]),
+            *(_figure(f.get(k)) for k in ("precision", "recall", "f1", "frame_pairs_per_s")),
+        )
+    console.print(table)
+
+
+@app.command("train")
+def train_command(
+    run: Annotated[Path, typer.Argument(help="A run folder with pairs.csv.")],
+    steps: Annotated[int | None, typer.Option("--steps", help="Training steps.")] = None,
+    kind: Annotated[str | None, typer.Option("--kind", help="cnn (default) or frcnn.")] = None,
+    resume: Annotated[
+        bool, typer.Option("--resume", help="Go on from checkpoints/last.pt.")
+    ] = False,
+) -> None:
+    """Train the embedding by the self-supervision -> embedder.pt, training_curve.png."""
+    from tools.perception_stage import train
+
+    config = with_overrides(_config(), "perception.embedding", steps=steps, kind=kind)
+    figures = _run_stage(train, run, config, resume=resume)
+    _show_figures(f"{escape(str(run))}: training", figures)
+
+
+@app.command("embed")
+def embed_command(
+    run: Annotated[Path, typer.Argument(help="A run folder with proposals.csv.")],
+    model: Annotated[
+        Path | None, typer.Option("--model", help="embedder.pt (default: the run's own).")
+    ] = None,
+    gallery: Annotated[
+        Path | None,
+        typer.Option("--gallery", help="Run folder of another scan: retrieval R@1 against it."),
+    ] = None,
+) -> None:
+    """Embed every proposal -> embeddings.npy (and retrieval R@1 against a gallery run)."""
+    from tools.perception_stage import embed
+
+    figures = _run_stage(embed, run, _config(), model_path=model, gallery=gallery)
+    _show_figures(f"{escape(str(run))}: embedding", figures)
 
 
 @app.command("align")
@@ -367,15 +474,17 @@ def bench_command(
 
     config = with_overrides(_config(), "bench", out=str(out) if out else None, frames=frames)
     results = run_bench(config, progress=lambda msg: errors.print(f"[dim]{msg}[/]"))
+    from tools.bench import target_met
+
     table = Table("figure", *[f"world {w['seed']}" for w in results["worlds"]], "target", "met")
     for key in results["worlds"][0]:
-        if key in ("seed",):
-            continue
-        values = [_figure(w[key]) for w in results["worlds"]]
-        target = results["summary"].get(key)
-        met = "" if target is None else ("yes" if target["met"] else "[red]NO[/]")
-        table.add_row(key, *values, target["target"] if target else "", met)
-    console.print(table)
+        values = [w.get(key) for w in results["worlds"]]
+        if key == "seed" or any(isinstance(v, (list, dict)) for v in values):
+            continue  # the sweeps and curves stay in the results file
+        rule = TARGETS.get(key.split(".")[0])
+        met = [target_met(key, v) for v in values]
+        shown = "" if rule is None else ("yes" if all(met) else "[red]NO[/]")
+        table.add_row(key, *map(_figure, values), f"{rule[0]} {rule[1]}" if rule else "", shown)
     console.print(f"results: {config.bench.out}")
     missed = [k for k in TARGETS if not results["summary"][k]["met"]]
     if missed:

@@ -237,6 +237,133 @@ class TsdfConfig(Section):
     width: int = Field(320, ge=32, le=4096, description="Width (px) frames are fused at.")
 
 
+class GeometricConfig(Section):
+    """Depth-segmentation proposals: large planes removed, the rest cut at jumps and creases."""
+
+    width: int = Field(160, ge=32, le=4096, description="Width (px) the segmentation works at.")
+    depth_max_m: float = Field(5.0, gt=0, description="Depth beyond this is ignored (m).")
+    plane_distance_m: float = Field(0.02, gt=0, description="RANSAC plane inlier distance (m).")
+    plane_min_share: float = Field(
+        0.04, gt=0, le=1, description="Least share of the depth points a removed plane holds."
+    )
+    plane_min_extent_m: float = Field(
+        0.5, ge=0, description="A plane is structure (removed) when both its extents exceed this."
+    )
+    max_planes: int = Field(6, ge=0, description="Planes tried per frame.")
+    ransac_iterations: int = Field(60, ge=1, description="RANSAC iterations per plane.")
+    jump_ratios: list[float] = Field(
+        default_factory=lambda: [0.01, 0.03],
+        description="Depth jumps (share of depth) that cut segments; one scale each.",
+    )
+    crease_deg: float | None = Field(
+        40.0, gt=0, le=180, description="Normal turn (deg) that also cuts; null = depth only."
+    )
+    merge_px: int = Field(0, ge=0, description="Also propose touching segments merged (px).")
+    min_segment_px: int = Field(6, ge=1, description="Least pixels of a segment (working res).")
+
+
+class ProposalsConfig(Section):
+    """Class-agnostic proposals (``ssod propose``)."""
+
+    source: Literal["geometric", "rpn", "gt"] = Field(
+        "geometric", description="geometric (depth, no weights), rpn (Faster R-CNN) or gt."
+    )
+    max_per_frame: int = Field(100, ge=1, description="Most proposals kept a frame, best first.")
+    nms_iou: float = Field(0.7, gt=0, le=1, description="Non-maximum suppression IoU.")
+    rpn_weights: Path | None = Field(
+        None, description="rpn: Faster R-CNN .pth file; null = torchvision's cache; 'random'."
+    )
+    rpn_score_thresh: float = Field(0.01, ge=0, le=1, description="rpn: least objectness.")
+    rpn_min_size: int = Field(
+        800, ge=32, description="rpn: images resized to this short side first (px)."
+    )
+    device: str = Field("auto", description="rpn: auto, cpu or cuda[:N].")
+    geometric: GeometricConfig = Field(default_factory=GeometricConfig)
+
+
+class AssociationConfig(Section):
+    """Proposals associated across frames through depth and poses (``ssod associate``)."""
+
+    rule: Literal["improved", "paper"] = Field(
+        "improved", description="paper: the paper's rule exactly; improved: see the README."
+    )
+    min_iou: float = Field(
+        0.3, ge=0, lt=1, description="improved: least IoU, taken both ways (paper: always 0.1)."
+    )
+    foreground_m: float = Field(
+        0.3, gt=0, description="improved: box points within this of its front depth are used (m)."
+    )
+    occlusion_m: float = Field(
+        0.05, ge=0, description="improved: a point this far behind frame l's depth is hidden (m)."
+    )
+    occlusion_share: float = Field(0.03, ge=0, description="...plus this share of its depth.")
+    min_visible: float = Field(
+        0.5, ge=0, le=1, description="improved: least share of a box's points visible in l."
+    )
+    depth_gap_m: float | None = Field(
+        0.1, ge=0, description="improved: most depth gap between matched boxes (m); null = off."
+    )
+    depth_gap_share: float = Field(0.05, ge=0, description="...plus this share of the depth.")
+    depth_width: int = Field(160, ge=16, le=4096, description="Width (px) depth is used at.")
+    pair_max_distance_m: float = Field(
+        3.0, gt=0, description="Candidate frame pairs: camera centres at most this far apart (m)."
+    )
+    pair_max_angle_deg: float = Field(
+        70.0, gt=0, le=180, description="...view directions at most this far apart (deg)."
+    )
+    pair_min_overlap: float = Field(
+        0.3, ge=0, le=1, description="...and this share of each one's depth seen by the other."
+    )
+    max_partners: int = Field(20, ge=1, description="Most later partners a frame is paired with.")
+    evaluate_gt_poses: bool = Field(
+        True, description="Also associate with the sequence's own poses, to compare (metrics)."
+    )
+
+
+class EmbeddingConfig(Section):
+    """The self-supervised embedding (``ssod train``, ``ssod embed``)."""
+
+    kind: Literal["cnn", "frcnn"] = Field(
+        "cnn", description="cnn: small CNN on crops, from scratch; frcnn: the paper's RoI head."
+    )
+    dim: int = Field(128, ge=2, description="Embedding dimension (L2-normalised).")
+    crop_px: int = Field(64, ge=16, le=512, description="cnn: crop side (px).")
+    crop_jitter_px: int = Field(4, ge=0, description="cnn: random shift of training crops (px).")
+    crop_context: float = Field(0.1, ge=0, le=1, description="cnn: box widened by this share.")
+    use_depth: bool = Field(False, description="cnn: add relative depth as a fourth channel.")
+    width: int = Field(32, ge=4, description="cnn: channels of the first block.")
+    frcnn_weights: Path | None = Field(
+        None, description="frcnn: Faster R-CNN .pth file; null = torchvision's cache; 'random'."
+    )
+    frcnn_min_size: int = Field(
+        800, ge=32, description="frcnn: images resized to this short side first (px)."
+    )
+    steps: int = Field(2000, ge=1, description="Training steps.")
+    lr: float = Field(1e-4, gt=0, description="Adam learning rate.")
+    lr_decay: float = Field(0.94, gt=0, le=1, description="Learning-rate decay factor...")
+    lr_decay_every: int = Field(1000, ge=1, description="...applied every this many steps.")
+    margin: float = Field(1.0, gt=0, description="Triplet margin.")
+    negatives: Literal["same_frame", "miner"] = Field(
+        "same_frame",
+        description="same_frame: the paper's; miner: PML semihard miner on association labels.",
+    )
+    frames_per_step: int = Field(24, ge=2, description="Frames of a step: a location + partners.")
+    min_crops: int = Field(64, ge=2, description="Least distinct proposals a step.")
+    max_triplets: int = Field(64, ge=1, description="Most triplets a step.")
+    checkpoint_every: int = Field(250, ge=1, description="Steps between checkpoints.")
+    seed: int = Field(0, ge=0, description="Seed of sampling, augmentation and initialisation.")
+    device: str = Field("auto", description="auto (CUDA when present), cpu or cuda[:N].")
+    threads: int = Field(0, ge=0, description="CPU threads for torch (0 = torch's default).")
+
+
+class PerceptionConfig(Section):
+    """Proposals, association and the embedding."""
+
+    proposals: ProposalsConfig = Field(default_factory=ProposalsConfig)
+    association: AssociationConfig = Field(default_factory=AssociationConfig)
+    embedding: EmbeddingConfig = Field(default_factory=EmbeddingConfig)
+
+
 class MappingConfig(Section):
     """The mapping stage (``ssod map``): poses, keyframes and loops, the fused map."""
 
@@ -253,6 +380,7 @@ class SsodConfig(Section):
 
     reader: ReaderConfig = Field(default_factory=ReaderConfig)
     mapping: MappingConfig = Field(default_factory=MappingConfig)
+    perception: PerceptionConfig = Field(default_factory=PerceptionConfig)
     synth: SynthConfig = Field(default_factory=SynthConfig)
     bench: BenchConfig = Field(default_factory=BenchConfig)
 
@@ -293,9 +421,13 @@ def validated(data: dict, source: str | Path = "<config>") -> SsodConfig:
 
 
 def with_overrides(config: SsodConfig, section: str, **values) -> SsodConfig:
-    """``config`` with fields of ``section`` replaced (None values are left alone), re-validated."""
+    """``config`` with fields of ``section`` (dotted for a nested one, e.g.
+    ``perception.proposals``) replaced (None values are left alone), re-validated."""
     data = config.model_dump(mode="json")
-    data[section].update({k: v for k, v in values.items() if v is not None})
+    part = data
+    for key in section.split("."):
+        part = part[key]
+    part.update({k: v for k, v in values.items() if v is not None})
     return validated(data, "command line")
 
 

@@ -15,7 +15,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-import yaml
 
 from mapping import imageio
 from mapping.camera import downscaled_rgbd
@@ -26,6 +25,7 @@ from mapping.slam import GraphSettings, LoopSettings, PoseEstimate, estimate_pos
 from mapping.trajectory import evaluate, plot_trajectories, write_kitti, write_tum
 from mapping.tsdf import TsdfMap
 from tools.config import MappingConfig, SsodConfig
+from tools.runs import finite, start_run, write_config
 
 Progress = Callable[[str, int, int], None]
 
@@ -92,9 +92,9 @@ class MappingOutcome:
 def run(seq: Sequence, out: Path, config: SsodConfig, progress: Progress | None = None):
     """Poses, map and evaluation of ``seq`` into the run folder ``out``."""
     out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
+    start_run(out, seq.path)
     cfg = config.mapping
-    imageio.atomic_write_text(out / "config.yaml", yaml.safe_dump(config.model_dump(mode="json")))
+    write_config(out, config)
     seconds = {}
     started = time.perf_counter()
     graph, loops = graph_settings(cfg)
@@ -178,7 +178,7 @@ def _metrics(seq: Sequence, estimate: PoseEstimate, seconds: dict, fused: TsdfMa
             path_length_m=m.path_length_m,
             extent_m=m.extent_m,
         )
-    return {"mapping": _finite(mapping)}
+    return {"mapping": finite(mapping)}
 
 
 def _evaluated(seq: Sequence, estimate: PoseEstimate):
@@ -192,15 +192,6 @@ def _evaluated(seq: Sequence, estimate: PoseEstimate):
         return evaluate(seq.timestamps, estimate.poses, seq.timestamps, gt, align=align)
     except ValueError:  # fewer than 3 frames with both an estimate and a ground-truth pose
         return None
-
-
-def _finite(value):
-    """``value`` with NaN and infinities as None: JSON has no NaN."""
-    if isinstance(value, dict):
-        return {k: _finite(v) for k, v in value.items()}
-    if isinstance(value, float) and not np.isfinite(value):
-        return None
-    return value
 
 
 def _rate(count: int, seconds: float | None) -> float | None:

@@ -9,20 +9,12 @@ from pathlib import Path
 
 import pytest
 import yaml
-from rich.console import Console
 
 from tests.conftest import tiny_synth_config
 from tools import cli
 from tools.config import SsodConfig, validated
 
 REPO = Path(__file__).resolve().parents[2]
-
-
-@pytest.fixture(autouse=True)
-def plain_consoles(monkeypatch):
-    # Plain text whatever pytest's capture mode, so assertions never meet colour codes.
-    monkeypatch.setattr(cli, "console", Console(force_terminal=False, no_color=True))
-    monkeypatch.setattr(cli, "errors", Console(stderr=True, force_terminal=False, no_color=True))
 
 
 @pytest.fixture
@@ -32,14 +24,6 @@ def tiny_yaml(tmp_path) -> Path:
     path = tmp_path / "tiny.yaml"
     path.write_text(yaml.safe_dump({"synth": synth}))
     return path
-
-
-def run(capsys, *args: str | Path) -> tuple[int, str, str]:
-    """Exit code, stdout and stderr of ``ssod ARGS``."""
-    with pytest.raises(SystemExit) as exited:
-        cli.main([str(a) for a in args])
-    out, err = capsys.readouterr()
-    return exited.value.code, out, err
 
 
 def one_line(text: str) -> str:
@@ -65,8 +49,8 @@ def frames_of(world: Path, scene: str) -> int:
 # --- help and usage ------------------------------------------------------------------------
 
 
-def test_help_shows_the_examples_unwrapped(capsys):
-    code, out, _ = run(capsys, "--help")
+def test_help_shows_the_examples_unwrapped(ssod):
+    code, out, _ = ssod("--help")
     assert code == 0
     for command in ("config", "synth", "demo", "info", "bench"):
         assert command in out
@@ -77,8 +61,8 @@ def test_help_shows_the_examples_unwrapped(capsys):
 
 
 @pytest.mark.parametrize("command", ["config", "synth", "demo", "info", "bench"])
-def test_every_command_has_help(capsys, command):
-    code, out, _ = run(capsys, command, "--help")
+def test_every_command_has_help(ssod, command):
+    code, out, _ = ssod(command, "--help")
     assert code == 0
     assert f"ssod {command}" in out
 
@@ -93,15 +77,15 @@ def test_every_command_has_help(capsys, command):
         (["info", ".", "--resize-width", "wide"], "Invalid value for '--resize-width'"),
     ],
 )
-def test_usage_errors_exit_2(capsys, args, says):
-    code, out, err = run(capsys, *args)
+def test_usage_errors_exit_2(ssod, args, says):
+    code, out, err = ssod(*args)
     assert code == 2
     assert says in err
     assert "internal error" not in err and "Traceback" not in out + err
 
 
-def test_no_arguments_shows_the_help(capsys):
-    code, out, err = run(capsys)
+def test_no_arguments_shows_the_help(ssod):
+    code, out, err = ssod()
     assert code == 2  # click's convention for no_args_is_help
     assert "Commands" in out + err
 
@@ -109,32 +93,32 @@ def test_no_arguments_shows_the_help(capsys):
 # --- config --------------------------------------------------------------------------------
 
 
-def test_config_prints_yaml_that_validates(capsys):
-    code, out, _ = run(capsys, "config")
+def test_config_prints_yaml_that_validates(ssod):
+    code, out, _ = ssod("config")
     assert code == 0
     assert validated(yaml.safe_load(out)) == SsodConfig()
     assert "# Everything in the world follows from this seed." in out
 
 
-def test_config_resolves_the_config_file(capsys, tiny_yaml):
-    code, out, _ = run(capsys, "--config", tiny_yaml, "config")
+def test_config_resolves_the_config_file(ssod, tiny_yaml):
+    code, out, _ = ssod("--config", tiny_yaml, "config")
     assert code == 0
     config = validated(yaml.safe_load(out))
     assert config.synth == tiny_synth_config(scans=1, captures=["grid"])
 
 
-def test_config_out_writes_the_file(capsys, tmp_path):
+def test_config_out_writes_the_file(ssod, tmp_path):
     target = tmp_path / "my.yaml"
-    code, out, _ = run(capsys, "config", "--out", target)
+    code, out, _ = ssod("config", "--out", target)
     assert code == 0
     assert "wrote" in out
     assert validated(yaml.safe_load(target.read_text())) == SsodConfig()
 
 
-def test_bad_config_is_one_error_line(capsys, tmp_path):
+def test_bad_config_is_one_error_line(ssod, tmp_path):
     bad = tmp_path / "bad.yaml"
     bad.write_text("synth:\n  seed: 1\n  bogus: 2\n")
-    code, out, err = run(capsys, "--config", bad, "config")
+    code, out, err = ssod("--config", bad, "config")
     assert code == 2
     line = one_line(err)
     assert line.startswith(f"error: {bad}: synth.bogus")
@@ -142,17 +126,17 @@ def test_bad_config_is_one_error_line(capsys, tmp_path):
     assert "Traceback" not in out + err
 
 
-def test_invalid_yaml_config_names_the_line(capsys, tmp_path):
+def test_invalid_yaml_config_names_the_line(ssod, tmp_path):
     bad = tmp_path / "bad.yaml"
     bad.write_text("synth:\n  seed: [1, 2\n")
-    code, _, err = run(capsys, "--config", bad, "config")
+    code, _, err = ssod("--config", bad, "config")
     assert code == 2
     assert one_line(err).startswith(f"error: {bad}:")
     assert "not valid YAML" in err
 
 
-def test_missing_config_file(capsys, tmp_path):
-    code, _, err = run(capsys, "--config", tmp_path / "nope.yaml", "config")
+def test_missing_config_file(ssod, tmp_path):
+    code, _, err = ssod("--config", tmp_path / "nope.yaml", "config")
     assert code == 2
     assert one_line(err) == f"error: {tmp_path / 'nope.yaml'}: config file does not exist"
 
@@ -160,9 +144,9 @@ def test_missing_config_file(capsys, tmp_path):
 # --- synth ---------------------------------------------------------------------------------
 
 
-def test_synth_writes_a_world(capsys, tmp_path, tiny_yaml):
+def test_synth_writes_a_world(ssod, tmp_path, tiny_yaml):
     out_dir = tmp_path / "world"
-    code, out, _ = run(capsys, "--config", tiny_yaml, "synth", "--out", out_dir)
+    code, out, _ = ssod("--config", tiny_yaml, "synth", "--out", out_dir)
     assert code == 0
     assert (out_dir / "world.json").is_file()
     assert (out_dir / "instance_id_map.txt").is_file()
@@ -172,10 +156,10 @@ def test_synth_writes_a_world(capsys, tmp_path, tiny_yaml):
     assert "grid_1" in out and "seed 5" in flat(out)
 
 
-def test_synth_flags_override_the_config(capsys, tmp_path, tiny_yaml):
+def test_synth_flags_override_the_config(ssod, tmp_path, tiny_yaml):
     out_dir = tmp_path / "world"
     args = ["--config", tiny_yaml, "synth", "--out", out_dir, "--seed", "3", "--frames", "12"]
-    code, _, _ = run(capsys, *args)
+    code, _, _ = ssod(*args)
     assert code == 0
     record = json.loads((out_dir / "world.json").read_text())
     assert record["seed"] == 3
@@ -183,19 +167,19 @@ def test_synth_flags_override_the_config(capsys, tmp_path, tiny_yaml):
     assert frames_of(out_dir, "grid_1") == 12
 
 
-def test_synth_bad_flag_value_is_an_input_error(capsys, tmp_path):
-    code, _, err = run(capsys, "synth", "--out", tmp_path / "w", "--rooms", "9")
+def test_synth_bad_flag_value_is_an_input_error(ssod, tmp_path):
+    code, _, err = ssod("synth", "--out", tmp_path / "w", "--rooms", "9")
     assert code == 2
     assert one_line(err).startswith("error: command line: synth.rooms_min")
     assert not (tmp_path / "w").exists()
 
 
-def test_synth_refuses_a_non_empty_folder(capsys, tmp_path, tiny_yaml):
+def test_synth_refuses_a_non_empty_folder(ssod, tmp_path, tiny_yaml):
     taken = tmp_path / "taken"
     (taken / "sub").mkdir(parents=True)
     (taken / "keep.txt").write_text("mine")
     before = listing(taken)
-    code, out, err = run(capsys, "--config", tiny_yaml, "synth", "--out", taken)
+    code, out, err = ssod("--config", tiny_yaml, "synth", "--out", taken)
     assert code == 2
     line = one_line(err)
     assert line.startswith(f"error: {taken}: already exists")
@@ -220,19 +204,19 @@ def _fail_on_third_frame(monkeypatch, error: BaseException) -> None:
     monkeypatch.setattr(world.Renderer, "render", render)
 
 
-def test_failed_synth_leaves_no_folder(capsys, monkeypatch, tmp_path, tiny_yaml):
+def test_failed_synth_leaves_no_folder(ssod, monkeypatch, tmp_path, tiny_yaml):
     _fail_on_third_frame(monkeypatch, RuntimeError("renderer died"))
     out_dir = tmp_path / "world"
-    code, _, err = run(capsys, "--config", tiny_yaml, "synth", "--out", out_dir)
+    code, _, err = ssod("--config", tiny_yaml, "synth", "--out", out_dir)
     assert code == 1
     assert "RuntimeError: renderer died" in err and "--debug" in err
     assert not out_dir.exists()
     assert listing(tmp_path) == ["tiny.yaml"]  # no .world.partial either
 
 
-def test_interrupted_synth_leaves_no_folder(capsys, monkeypatch, tmp_path, tiny_yaml):
+def test_interrupted_synth_leaves_no_folder(ssod, monkeypatch, tmp_path, tiny_yaml):
     _fail_on_third_frame(monkeypatch, KeyboardInterrupt())
-    code, _, err = run(capsys, "--config", tiny_yaml, "synth", "--out", tmp_path / "world")
+    code, _, err = ssod("--config", tiny_yaml, "synth", "--out", tmp_path / "world")
     assert code == 130
     assert "aborted" in err
     assert listing(tmp_path) == ["tiny.yaml"]
@@ -241,29 +225,29 @@ def test_interrupted_synth_leaves_no_folder(capsys, monkeypatch, tmp_path, tiny_
 # --- demo ----------------------------------------------------------------------------------
 
 
-def test_demo_reuses_its_world(capsys, tmp_path, tiny_yaml):
+def test_demo_reuses_its_world(ssod, tmp_path, tiny_yaml):
     out_dir = tmp_path / "demo"
-    code, out, _ = run(capsys, "--config", tiny_yaml, "demo", "--out", out_dir)
+    code, out, _ = ssod("--config", tiny_yaml, "demo", "--out", out_dir)
     assert code == 0
     assert (out_dir / "world.json").is_file()
     assert "already holds" not in flat(out)
     stamp = (out_dir / "world.json").stat().st_mtime_ns
 
-    code, out, _ = run(capsys, "--config", tiny_yaml, "demo", "--out", out_dir)
+    code, out, _ = ssod("--config", tiny_yaml, "demo", "--out", out_dir)
     assert code == 0
     assert "already holds this world" in flat(out)
     assert "grid_1" in out
     assert (out_dir / "world.json").stat().st_mtime_ns == stamp
 
 
-def test_demo_with_other_settings_refuses_the_folder(capsys, tmp_path, tiny_yaml):
+def test_demo_with_other_settings_refuses_the_folder(ssod, tmp_path, tiny_yaml):
     out_dir = tmp_path / "demo"
-    assert run(capsys, "--config", tiny_yaml, "demo", "--out", out_dir)[0] == 0
+    assert ssod("--config", tiny_yaml, "demo", "--out", out_dir)[0] == 0
     other = tmp_path / "other.yaml"
     data = yaml.safe_load(tiny_yaml.read_text())
     data["synth"]["seed"] = 6
     other.write_text(yaml.safe_dump(data))
-    code, _, err = run(capsys, "--config", other, "demo", "--out", out_dir)
+    code, _, err = ssod("--config", other, "demo", "--out", out_dir)
     assert code == 2
     assert "already exists" in one_line(err)
 
@@ -272,8 +256,8 @@ def test_demo_with_other_settings_refuses_the_folder(capsys, tmp_path, tiny_yaml
 
 
 @pytest.mark.parametrize("scene", ["grid_1", "trajectory_1"])
-def test_info_on_an_avd_scene(capsys, tiny_world, scene):
-    code, out, _ = run(capsys, "info", tiny_world / scene)
+def test_info_on_an_avd_scene(ssod, tiny_world, scene):
+    code, out, _ = ssod("info", tiny_world / scene)
     assert code == 0
     text = flat(out)
     assert "format │ avd" in text
@@ -282,38 +266,38 @@ def test_info_on_an_avd_scene(capsys, tiny_world, scene):
 
 
 @pytest.mark.parametrize("scene", ["grid_1", "trajectory_1"])
-def test_info_as_tum(capsys, tiny_world, scene):
-    code, out, _ = run(capsys, "info", tiny_world / scene, "--format", "tum")
+def test_info_as_tum(ssod, tiny_world, scene):
+    code, out, _ = ssod("info", tiny_world / scene, "--format", "tum")
     assert code == 0
     text = flat(out)
     assert "format │ tum" in text
     assert f"frames │ {frames_of(tiny_world, scene)} " in text
 
 
-def test_info_resize_width(capsys, tiny_world):
-    code, out, _ = run(capsys, "info", tiny_world / "grid_1", "--resize-width", "80")
+def test_info_resize_width(ssod, tiny_world):
+    code, out, _ = ssod("info", tiny_world / "grid_1", "--resize-width", "80")
     assert code == 0
     assert "80x60" in out
 
 
-def test_info_bad_format_value(capsys, tiny_world):
-    code, _, err = run(capsys, "info", tiny_world / "grid_1", "--format", "kitti")
+def test_info_bad_format_value(ssod, tiny_world):
+    code, _, err = ssod("info", tiny_world / "grid_1", "--format", "kitti")
     assert code == 2
     assert one_line(err).startswith("error: command line: reader.format")
 
 
-def test_info_on_a_missing_path(capsys, tmp_path):
+def test_info_on_a_missing_path(ssod, tmp_path):
     missing = tmp_path / "nowhere"
-    code, out, err = run(capsys, "info", missing)
+    code, out, err = ssod("info", missing)
     assert code == 2
     assert one_line(err).startswith(f"error: {missing}: does not exist")
     assert "Traceback" not in out + err
 
 
-def test_info_on_an_empty_folder(capsys, tmp_path):
+def test_info_on_an_empty_folder(ssod, tmp_path):
     empty = tmp_path / "empty"
     empty.mkdir()
-    code, _, err = run(capsys, "info", empty)
+    code, _, err = ssod("info", empty)
     assert code == 2
     assert one_line(err).startswith(f"error: {empty}: folder is empty")
 
@@ -328,9 +312,9 @@ def _break_config(monkeypatch) -> None:
     monkeypatch.setattr(cli, "commented_yaml", boom)
 
 
-def test_internal_error_is_one_line_and_exit_1(capsys, monkeypatch):
+def test_internal_error_is_one_line_and_exit_1(ssod, monkeypatch):
     _break_config(monkeypatch)
-    code, out, err = run(capsys, "config")
+    code, out, err = ssod("config")
     assert code == 1
     line = one_line(err)
     assert line.startswith("internal error: RuntimeError: boom")
@@ -338,9 +322,9 @@ def test_internal_error_is_one_line_and_exit_1(capsys, monkeypatch):
     assert "Traceback" not in out + err
 
 
-def test_debug_shows_the_traceback(capsys, monkeypatch):
+def test_debug_shows_the_traceback(ssod, monkeypatch):
     _break_config(monkeypatch)
-    code, _, err = run(capsys, "--debug", "config")
+    code, _, err = ssod("--debug", "config")
     assert code == 1
     assert "Traceback (most recent call last)" in err
     assert "RuntimeError: boom" in err

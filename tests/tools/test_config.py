@@ -207,6 +207,14 @@ def test_with_overrides_takes_nested_sections():
     assert changed.synth.grid.frames == 12
 
 
+def test_with_overrides_takes_a_dotted_section():
+    changed = with_overrides(SsodConfig(), "perception.proposals", source="gt", nms_iou=None)
+    assert changed.perception.proposals.source == "gt"
+    assert changed.perception.proposals.nms_iou == SsodConfig().perception.proposals.nms_iou
+    with pytest.raises(InputError, match=r"perception\.proposals\.source"):
+        with_overrides(SsodConfig(), "perception.proposals", source="sift")
+
+
 def test_with_overrides_revalidates():
     with pytest.raises(InputError, match=r"^command line: synth\.instances: .*equal to 1"):
         with_overrides(SsodConfig(), "synth", instances=0)

@@ -7,28 +7,11 @@ import shutil
 
 import cv2
 import numpy as np
-import pytest
-from rich.console import Console
-
-from tools import cli
 
 
-@pytest.fixture(autouse=True)
-def plain_consoles(monkeypatch):
-    monkeypatch.setattr(cli, "console", Console(force_terminal=False, no_color=True, width=200))
-    monkeypatch.setattr(cli, "errors", Console(stderr=True, force_terminal=False, no_color=True))
-
-
-def run(capsys, *args):
-    with pytest.raises(SystemExit) as exited:
-        cli.main([str(a) for a in args])
-    out, err = capsys.readouterr()
-    return exited.value.code, out, err
-
-
-def test_map_estimates_poses_and_writes_the_run_folder(capsys, exact_world, tmp_path):
+def test_map_estimates_poses_and_writes_the_run_folder(ssod, exact_world, tmp_path):
     out = tmp_path / "run"
-    code, stdout, _ = run(capsys, "map", exact_world / "trajectory_1", "--out", out)
+    code, stdout, _ = ssod("map", exact_world / "trajectory_1", "--out", out)
     assert code == 0, stdout
     for name in ("config.yaml", "trajectory.tum", "trajectory.kitti", "map.ply", "mesh.ply",
                  "trajectory.png", "metrics.json"):  # fmt: skip
@@ -42,42 +25,40 @@ def test_map_estimates_poses_and_writes_the_run_folder(capsys, exact_world, tmp_
     assert "frames/s" in stdout
 
 
-def test_map_with_ground_truth_poses(capsys, tiny_world, tmp_path):
-    code, _, _ = run(capsys, "map", tiny_world / "grid_1", "--out", tmp_path / "r", "--poses", "gt")
+def test_map_with_ground_truth_poses(ssod, tiny_world, tmp_path):
+    code, _, _ = ssod("map", tiny_world / "grid_1", "--out", tmp_path / "r", "--poses", "gt")
     assert code == 0
     m = json.loads((tmp_path / "r" / "metrics.json").read_text())["mapping"]
     assert m["mode"] == "gt" and m["ate_rmse_m"] == 0.0
 
 
-def test_map_refuses_an_unknown_pose_mode(capsys, tiny_world, tmp_path):
-    code, _, err = run(
-        capsys, "map", tiny_world / "grid_1", "--out", tmp_path / "r", "--poses", "x"
-    )
+def test_map_refuses_an_unknown_pose_mode(ssod, tiny_world, tmp_path):
+    code, _, err = ssod("map", tiny_world / "grid_1", "--out", tmp_path / "r", "--poses", "x")
     assert code == 2 and err.strip().startswith("error:") and "poses" in err
     assert not (tmp_path / "r").exists()
 
 
-def test_map_goes_on_over_frames_without_depth(capsys, exact_world, tmp_path):
+def test_map_goes_on_over_frames_without_depth(ssod, exact_world, tmp_path):
     scene = tmp_path / "scene"
     shutil.copytree(exact_world / "trajectory_1", scene)
     shutil.copy(exact_world / "instance_id_map.txt", tmp_path)
     depths = sorted((scene / "high_res_depth").glob("*.png"))
     for path in depths[10:13]:  # a gap of three frames with no depth at all
         cv2.imwrite(str(path), np.zeros_like(cv2.imread(str(path), cv2.IMREAD_UNCHANGED)))
-    code, stdout, _ = run(capsys, "map", scene, "--out", tmp_path / "r")
+    code, stdout, _ = ssod("map", scene, "--out", tmp_path / "r")
     assert code == 0, stdout
     m = json.loads((tmp_path / "r" / "metrics.json").read_text())["mapping"]
     assert m["lost_frames"] >= 3
     assert m["ate_rmse_m"] < 0.1
 
 
-def test_align_brings_scan_b_into_scan_a_within_2cm(capsys, tiny_world, tmp_path):
+def test_align_brings_scan_b_into_scan_a_within_2cm(ssod, tiny_world, tmp_path):
     import open3d as o3d
     from scipy.spatial.transform import Rotation
 
     a, b = tmp_path / "a", tmp_path / "b"
-    assert run(capsys, "map", tiny_world / "grid_1", "--out", a, "--poses", "gt")[0] == 0
-    assert run(capsys, "map", tiny_world / "grid_2", "--out", b, "--poses", "gt")[0] == 0
+    assert ssod("map", tiny_world / "grid_1", "--out", a, "--poses", "gt")[0] == 0
+    assert ssod("map", tiny_world / "grid_2", "--out", b, "--poses", "gt")[0] == 0
     # Put scan B's map in a frame of its own, as an estimate from scratch would be.
     T_b_world = np.eye(4)
     T_b_world[:3, :3] = Rotation.from_euler("zyx", [25, 2, 0], degrees=True).as_matrix()
@@ -87,7 +68,7 @@ def test_align_brings_scan_b_into_scan_a_within_2cm(capsys, tiny_world, tmp_path
     frame = json.loads((b / "map_frame.json").read_text())
     frame["T_world_map_gt"] = np.linalg.inv(T_b_world).tolist()
     (b / "map_frame.json").write_text(json.dumps(frame))
-    code, stdout, _ = run(capsys, "align", a, b)
+    code, stdout, _ = ssod("align", a, b)
     assert code == 0, stdout
     record = json.loads((b / "alignment.json").read_text())
     assert record == json.loads((a / "alignment.json").read_text())
@@ -95,14 +76,14 @@ def test_align_brings_scan_b_into_scan_a_within_2cm(capsys, tiny_world, tmp_path
     assert record["error_translation_m"] < 0.02 and record["error_rotation_deg"] < 1.0
 
 
-def test_align_needs_maps(capsys, tmp_path):
+def test_align_needs_maps(ssod, tmp_path):
     (tmp_path / "a").mkdir()
-    code, _, err = run(capsys, "align", tmp_path / "a", tmp_path / "a")
+    code, _, err = ssod("align", tmp_path / "a", tmp_path / "a")
     assert code == 2 and "map.ply" in err and "ssod map" in err
 
 
 def test_map_on_two_frames_writes_valid_metrics_without_an_error_figure(
-    capsys, exact_world, tmp_path
+    ssod, exact_world, tmp_path
 ):
     from mapping.readers import open_sequence
 
@@ -119,13 +100,13 @@ def test_map_on_two_frames_writes_valid_metrics_without_an_error_figure(
         for name in seq.names[:2]:
             for p in (exact_world / "trajectory_1" / sub).glob(f"{name[:13]}*"):
                 shutil.copy(p, scene / sub / p.name)
-    code, stdout, _ = run(capsys, "map", scene, "--out", tmp_path / "r", "--format", "tum")
+    code, stdout, _ = ssod("map", scene, "--out", tmp_path / "r", "--format", "tum")
     assert code == 0, stdout
     text = (tmp_path / "r" / "metrics.json").read_text()
     assert "NaN" not in text
     assert json.loads(text)["mapping"].get("ate_rmse_m") is None
 
 
-def test_align_refuses_a_voxel_of_zero(capsys, tmp_path):
-    code, _, err = run(capsys, "align", tmp_path, tmp_path, "--voxel", "0")
+def test_align_refuses_a_voxel_of_zero(ssod, tmp_path):
+    code, _, err = ssod("align", tmp_path, tmp_path, "--voxel", "0")
     assert code == 2 and "voxel" in err

@@ -64,7 +64,7 @@ class House:
 
 
 def _room_grid(rng: np.random.Generator, n_rooms: int) -> list[Room]:
-    cols, rows = {2: (2, 1), 3: (3, 1), 4: (2, 2)}[n_rooms]
+    cols, rows = {1: (1, 1), 2: (2, 1), 3: (3, 1), 4: (2, 2)}[n_rooms]
     xs = np.concatenate([[0.0], np.cumsum(rng.uniform(3.6, 5.0, cols))])
     ys = np.concatenate([[0.0], np.cumsum(rng.uniform(3.6, 5.0, rows))])
     return [Room(xs[i], ys[j], xs[i + 1], ys[j + 1]) for j in range(rows) for i in range(cols)]

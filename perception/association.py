@@ -1,0 +1,409 @@
+"""The self-supervisory signal: proposals of two frames associated through depth and poses.
+
+For frames k, l the depth points inside a proposal of k are moved into l
+(``K · T_l^-1 · T_k · x``), the min/max of their pixels is the projected box, and proposals
+whose projected box overlaps one of l's are the same object. Two rules:
+
+- ``paper``: exactly the paper's: every depth point inside the box, IoU > 0.1, and where
+  several boxes match together only the highest-IoU pairs kept (greedy, one pair per box);
+- ``improved``: only the box's foreground depth (the background seen inside the box would
+  stretch the projected box), points hidden behind l's own depth dropped (an occluded object
+  is not matched to its occluder), a box mostly hidden not projected, and mutual-best matching.
+
+Candidate frame pairs come from co-visibility (camera centres near, view directions alike, and
+depth points of one frame landing inside the other's image), so a grid scan's neighbouring
+positions and headings are paired, not only consecutive frames.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from mapping.camera import downscaled_depth
+from mapping.frame import Intrinsics
+from mapping.geometry import box_iou, inverse
+
+PAPER_MIN_IOU = 0.1
+
+
+@dataclass(frozen=True, eq=False)
+class DepthView:
+    """A frame as association sees it: downscaled depth and the pose of the camera.
+
+    ``depth_m`` (h,w) float32 at ``intrinsics`` (the downscaled camera); ``scale`` is full-size
+    pixels per downscaled pixel; ``T_world_cam`` 4x4 float64 or None (unposed: never paired).
+    """
+
+    depth_m: np.ndarray
+    intrinsics: Intrinsics
+    scale: float
+    T_world_cam: np.ndarray | None
+
+    @staticmethod
+    def of(depth_m: np.ndarray, intrinsics: Intrinsics, T_world_cam, width: int) -> DepthView:
+        small_depth, small = downscaled_depth(depth_m, intrinsics, width)
+        return DepthView(small_depth, small, intrinsics.width / small.width, T_world_cam)
+
+
+@dataclass(frozen=True, eq=False)
+class Pairs:
+    """Associated proposals: ``a``, ``b`` (N,) proposal ids (rows of the proposal table) in
+    frames ``frame_a`` < ``frame_b``, and ``iou`` (N,) of a's projected box with b."""
+
+    a: np.ndarray
+    b: np.ndarray
+    frame_a: np.ndarray
+    frame_b: np.ndarray
+    iou: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.a)
+
+    @staticmethod
+    def concatenate(parts: Sequence[Pairs]) -> Pairs:
+        if not parts:
+            empty_i, empty_f = np.zeros(0, np.int64), np.zeros(0, np.float32)
+            return Pairs(empty_i, empty_i, empty_i, empty_i, empty_f)
+        return Pairs(*(np.concatenate([getattr(p, f) for p in parts]) for f in _PAIR_FIELDS))
+
+
+_PAIR_FIELDS = ("a", "b", "frame_a", "frame_b", "iou")
+
+
+class BoxPoints:
+    """The depth points inside each proposal of one frame, kept as one ragged index array.
+
+    ``points`` (M,3) camera-frame points of the frame's valid downscaled depth; for box ``i``
+    its points are ``points[index[starts[i]:starts[i+1]]]``.
+    """
+
+    def __init__(self, view: DepthView, boxes_xyxy_px: np.ndarray, foreground_m: float | None):
+        depth = view.depth_m
+        K = view.intrinsics.K
+        v, u = np.nonzero(depth > 0)
+        z = depth[v, u].astype(np.float64)
+        self.points = np.stack(
+            [(u - K[0, 2]) / K[0, 0] * z, (v - K[1, 2]) / K[1, 1] * z, z], axis=1
+        )
+        # Where each downscaled pixel's centre falls in full-size pixel coordinates.
+        u_full = (u + 0.5) * view.scale - 0.5
+        v_full = (v + 0.5) * view.scale - 0.5
+        members = []
+        for x0, y0, x1, y1 in np.asarray(boxes_xyxy_px, dtype=np.float64).reshape(-1, 4):
+            inside = np.flatnonzero(
+                (u_full >= x0 - 0.5)
+                & (u_full < x1 - 0.5)
+                & (v_full >= y0 - 0.5)
+                & (v_full < y1 - 0.5)
+            )
+            if foreground_m is not None and len(inside):
+                front = np.percentile(z[inside], 10)
+                inside = inside[z[inside] <= front + foreground_m]
+            members.append(inside)
+        self.index = np.concatenate(members) if members else np.zeros(0, np.int64)
+        self.starts = np.cumsum([0] + [len(m) for m in members])
+        # (n,) mean depth of each box's points (m), NaN for a box without any.
+        self.depth_m = np.array([z[m].mean() if len(m) else np.nan for m in members])
+
+    def __len__(self) -> int:
+        return len(self.starts) - 1
+
+
+def projected_boxes(
+    points: BoxPoints,
+    T_k: np.ndarray,
+    view_l: DepthView,
+    occlusion: tuple[float, float] | None = None,
+    min_visible: float = 0.0,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Each box of frame k projected into frame l: boxes (n,4) in l's full-size pixel-edge
+    coordinates (clipped to the image), which of them exist (n,) bool, and the mean depth (n,)
+    of their points seen from l (m).
+
+    ``occlusion`` = (metres, share of depth): points that l's depth shows hidden behind a
+    nearer surface by more than that are dropped; a box keeping less than ``min_visible`` of
+    its points is not projected.
+    """
+    n = len(points)
+    boxes = np.zeros((n, 4))
+    exists = np.zeros(n, dtype=bool)
+    if n == 0 or len(points.index) == 0:
+        return boxes, exists, np.full(n, np.nan)
+    T_l_k = inverse(view_l.T_world_cam) @ T_k
+    cam = points.points @ T_l_k[:3, :3].T + T_l_k[:3, 3]
+    K = view_l.intrinsics.K
+    z = cam[:, 2]
+    ahead = z > 1e-6
+    zs = np.where(ahead, z, 1.0)
+    u = cam[:, 0] / zs * K[0, 0] + K[0, 2]  # in l's downscaled pixels
+    v = cam[:, 1] / zs * K[1, 1] + K[1, 2]
+    h, w = view_l.depth_m.shape
+    keep = ahead.copy()
+    if occlusion is not None:
+        iu, iv = np.round(u).astype(np.int64), np.round(v).astype(np.int64)
+        seen = ahead & (iu >= 0) & (iu < w) & (iv >= 0) & (iv < h)
+        measured = np.zeros_like(z)
+        measured[seen] = view_l.depth_m[iv[seen], iu[seen]]
+        hidden = seen & (measured > 0) & (measured < z - occlusion[0] - occlusion[1] * z)
+        keep = seen & ~hidden
+    s = view_l.scale
+    # Downscaled pixel centres to full-size pixel-edge coordinates; each point stands for a
+    # downscaled pixel, s full-size pixels wide, so the box reaches half of one past its centre.
+    u_full = (u + 0.5) * s
+    v_full = (v + 0.5) * s
+    gathered = points.index
+    ok = keep[gathered]
+    box_of = np.repeat(np.arange(n), np.diff(points.starts))
+    counts = np.bincount(box_of, minlength=n)
+    kept = np.bincount(box_of, weights=ok, minlength=n)
+    exists = (kept > 0) & (kept >= min_visible * np.maximum(counts, 1))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        depth = np.bincount(box_of, weights=np.where(ok, z[gathered], 0.0), minlength=n) / kept
+    big = np.inf
+    for col, values, reduce in (
+        (0, u_full, np.minimum),
+        (1, v_full, np.minimum),
+        (2, u_full, np.maximum),
+        (3, v_full, np.maximum),
+    ):
+        fill = big if reduce is np.minimum else -big
+        picked = np.where(ok, values[gathered], fill)
+        out = np.full(n, fill)
+        reduce.at(out, box_of, picked)
+        boxes[:, col] = out + (-0.5 * s if reduce is np.minimum else 0.5 * s)
+    W, H = view_l.intrinsics.width * s, view_l.intrinsics.height * s
+    boxes[:, 0::2] = np.clip(boxes[:, 0::2], 0, W)
+    boxes[:, 1::2] = np.clip(boxes[:, 1::2], 0, H)
+    exists &= (boxes[:, 2] > boxes[:, 0]) & (boxes[:, 3] > boxes[:, 1])
+    return boxes, exists, depth
+
+
+def matched(iou: np.ndarray, min_iou: float, mutual: bool) -> tuple[np.ndarray, np.ndarray]:
+    """Index pairs (i, j) of an IoU matrix (n_k, n_l) above ``min_iou``, each box in one pair.
+
+    ``mutual``: i's best j where i is also j's best. Otherwise the paper's "only the pairs with
+    the highest IoU are kept": greedily, highest IoU first, each box taken once.
+    """
+    none = np.zeros(0, np.int64)
+    if iou.size == 0:
+        return none, none
+    if mutual:
+        best_j = iou.argmax(axis=1)
+        rows = np.arange(len(iou))
+        ok = (iou[rows, best_j] > min_iou) & (iou.argmax(axis=0)[best_j] == rows)
+        return rows[ok], best_j[ok]
+    candidates = np.argwhere(iou > min_iou)
+    order = np.argsort(-iou[candidates[:, 0], candidates[:, 1]], kind="stable")
+    used_i, used_j, pairs = set(), set(), []
+    for i, j in candidates[order]:
+        if i not in used_i and j not in used_j:
+            used_i.add(i)
+            used_j.add(j)
+            pairs.append((i, j))
+    if not pairs:
+        return none, none
+    i, j = np.array(pairs, np.int64).T
+    return i, j
+
+
+@dataclass(frozen=True)
+class AssociationRule:
+    """How two frames' proposals are matched (see the module docstring)."""
+
+    name: str = "improved"
+    min_iou: float = 0.3
+    foreground_m: float | None = 0.3
+    occlusion_m: float = 0.05
+    occlusion_share: float = 0.03
+    min_visible: float = 0.5
+    mutual: bool = True
+    symmetric: bool = True
+    depth_gap_m: float | None = 0.1
+    depth_gap_share: float = 0.05
+
+    @staticmethod
+    def paper() -> AssociationRule:
+        return AssociationRule("paper", PAPER_MIN_IOU, None, 0.0, 0.0, 0.0, False, False, None)
+
+    @property
+    def depth_tolerance(self) -> tuple[float, float] | None:
+        return None if self.depth_gap_m is None else (self.depth_gap_m, self.depth_gap_share)
+
+    @property
+    def occlusion(self) -> tuple[float, float] | None:
+        return None if self.name == "paper" else (self.occlusion_m, self.occlusion_share)
+
+
+def projected_iou(
+    points_k: BoxPoints,
+    view_k: DepthView,
+    view_l: DepthView,
+    boxes_l: np.ndarray,
+    points_l_depth: np.ndarray,
+    rule: AssociationRule,
+) -> np.ndarray:
+    """(n_k, n_l) IoU of frame k's proposals projected into l with l's proposals."""
+    projected, exists, depth = projected_boxes(
+        points_k, view_k.T_world_cam, view_l, rule.occlusion, rule.min_visible
+    )
+    if len(boxes_l) == 0 or len(projected) == 0:
+        return np.zeros((len(projected), len(boxes_l)))
+    iou = box_iou(projected, boxes_l)
+    iou[~exists] = 0.0
+    if rule.depth_tolerance is not None:
+        # The object seen from l must lie at the depth of l's proposal, not in front or behind.
+        metres, share = rule.depth_tolerance
+        gap = np.abs(depth[:, None] - points_l_depth[None, :])
+        iou[~(gap <= metres + share * points_l_depth[None, :])] = 0.0
+    return iou
+
+
+def associate_pair(
+    points_k: BoxPoints,
+    points_l: BoxPoints,
+    view_k: DepthView,
+    view_l: DepthView,
+    boxes_k: np.ndarray,
+    boxes_l: np.ndarray,
+    rule: AssociationRule,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Matches (i, j, IoU) between the proposals of frames k and l.
+
+    The paper projects k's boxes into l; the improved rule also l's into k and takes the
+    smaller of the two IoUs, so a pair must agree both ways.
+    """
+    iou = projected_iou(points_k, view_k, view_l, boxes_l, points_l.depth_m, rule)
+    if rule.symmetric:
+        back = projected_iou(points_l, view_l, view_k, boxes_k, points_k.depth_m, rule)
+        iou = np.minimum(iou, back.T)
+    i, j = matched(iou, rule.min_iou, rule.mutual)
+    return i, j, iou[i, j]
+
+
+def covisible_pairs(
+    views: Sequence[DepthView],
+    max_distance_m: float = 3.0,
+    max_angle_deg: float = 70.0,
+    min_overlap: float = 0.3,
+    max_partners: int = 20,
+    samples: int = 400,
+    seed: int = 0,
+) -> np.ndarray:
+    """Frame pairs (P,2) with k < l that see the same part of the scene.
+
+    Near cameras with alike view directions are checked by moving a sample of k's depth points
+    into l (and back): a pair is kept where at least ``min_overlap`` of them land in the other
+    image, in front of its camera. A frame keeps at most ``max_partners`` later partners, spread
+    evenly over them (a video's next frames are near copies of it).
+    """
+    posed = [i for i, v in enumerate(views) if v.T_world_cam is not None]
+    if len(posed) < 2:
+        return np.zeros((0, 2), np.int64)
+    poses = np.stack([views[i].T_world_cam for i in posed])
+    centres, axes = poses[:, :3, 3], poses[:, :3, 2]
+    near = np.linalg.norm(centres[:, None] - centres[None], axis=2) <= max_distance_m
+    alike = axes @ axes.T >= np.cos(np.radians(max_angle_deg))
+    rng = np.random.default_rng(seed)
+    samples_of = {i: _sample_points(views[i], samples, rng) for i in posed}
+    pairs = []
+    for a in range(len(posed)):
+        later = np.flatnonzero(near[a, a + 1 :] & alike[a, a + 1 :]) + a + 1
+        kept = []
+        for b in later:
+            k, l = posed[a], posed[b]
+            overlap = min(
+                _landing_share(samples_of[k], views[k], views[l]),
+                _landing_share(samples_of[l], views[l], views[k]),
+            )
+            if overlap >= min_overlap:
+                kept.append(l)
+        if len(kept) > max_partners:
+            kept = [
+                kept[i] for i in np.linspace(0, len(kept) - 1, max_partners).round().astype(int)
+            ]
+        pairs.extend((posed[a], l) for l in kept)
+    return np.array(pairs, np.int64).reshape(-1, 2)
+
+
+def _sample_points(view: DepthView, count: int, rng: np.random.Generator) -> np.ndarray:
+    v, u = np.nonzero(view.depth_m > 0)
+    if len(u) > count:
+        pick = rng.choice(len(u), count, replace=False)
+        v, u = v[pick], u[pick]
+    K = view.intrinsics.K
+    z = view.depth_m[v, u].astype(np.float64)
+    return np.stack([(u - K[0, 2]) / K[0, 0] * z, (v - K[1, 2]) / K[1, 1] * z, z], axis=1)
+
+
+def _landing_share(points_cam: np.ndarray, view_a: DepthView, view_b: DepthView) -> float:
+    if len(points_cam) == 0:
+        return 0.0
+    T = inverse(view_b.T_world_cam) @ view_a.T_world_cam
+    cam = points_cam @ T[:3, :3].T + T[:3, 3]
+    z = cam[:, 2]
+    K = view_b.intrinsics.K
+    with np.errstate(divide="ignore", invalid="ignore"):
+        u = cam[:, 0] / z * K[0, 0] + K[0, 2]
+        v = cam[:, 1] / z * K[1, 1] + K[1, 2]
+    h, w = view_b.depth_m.shape
+    inside = (z > 0.1) & (u >= -0.5) & (u < w - 0.5) & (v >= -0.5) & (v < h - 0.5)
+    return float(inside.mean())
+
+
+def associate(
+    views: Sequence[DepthView],
+    boxes: Sequence[np.ndarray],
+    first_id: Sequence[int],
+    frame_pairs: np.ndarray,
+    rule: AssociationRule,
+    progress: Callable[[int, int], None] | None = None,
+) -> Pairs:
+    """The positive pairs of every candidate frame pair.
+
+    ``boxes[f]`` are frame f's proposals (n_f,4), ``first_id[f]`` the proposal id of its first.
+    """
+    cache: dict[int, BoxPoints] = {}
+
+    def points_of(f: int) -> BoxPoints:
+        if f not in cache:
+            cache[f] = BoxPoints(views[f], boxes[f], rule.foreground_m)
+        return cache[f]
+
+    parts = []
+    for n, (k, l) in enumerate(frame_pairs):
+        i, j, iou = associate_pair(
+            points_of(k), points_of(l), views[k], views[l], boxes[k], boxes[l], rule
+        )
+        parts.append(_pairs(first_id[k] + i, first_id[l] + j, k, l, iou))
+        if progress:
+            progress(n + 1, len(frame_pairs))
+        for f in list(cache):  # frame pairs come in k order: keep the cache small
+            if f < k:
+                del cache[f]
+    return _unique(Pairs.concatenate(parts))
+
+
+def _pairs(a, b, k, l, iou) -> Pairs:
+    n = len(a)
+    return Pairs(
+        np.asarray(a, np.int64),
+        np.asarray(b, np.int64),
+        np.full(n, k, np.int64),
+        np.full(n, l, np.int64),
+        np.asarray(iou, np.float32),
+    )
+
+
+def _unique(pairs: Pairs) -> Pairs:
+    """One row per (a, b), keeping its highest IoU."""
+    if len(pairs) == 0:
+        return pairs
+    order = np.lexsort((-pairs.iou, pairs.b, pairs.a))
+    a, b = pairs.a[order], pairs.b[order]
+    first = np.ones(len(order), dtype=bool)
+    first[1:] = (a[1:] != a[:-1]) | (b[1:] != b[:-1])
+    keep = order[first]
+    return Pairs(*(getattr(pairs, f)[keep] for f in _PAIR_FIELDS))

@@ -1,0 +1,217 @@
+"""Geometric proposals from depth alone: remove the dominant planes, segment what remains.
+
+Floors, walls and table tops are found by RANSAC (Open3D) and taken away when they are large
+in metric extent (an object's face is a plane too, but a small one); what remains is cut at
+depth jumps and split into connected components, whose boxes are the proposals. Several jump
+thresholds and a merge of touching segments give proposals at more than one scale, overlapping
+the way an RPN's do. No weights, class-agnostic, and fast: it works on a downscaled depth image.
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+from mapping.camera import downscaled_depth
+from mapping.frame import Frame
+from mapping.geometry import backproject
+from perception.proposals import Proposals, finished
+
+
+class GeometricProposals:
+    """Depth-segmentation proposals (the default source)."""
+
+    name = "geometric"
+
+    def __init__(
+        self,
+        width: int = 160,
+        depth_max_m: float = 5.0,
+        plane_distance_m: float = 0.02,
+        plane_min_share: float = 0.04,
+        plane_min_extent_m: float = 0.5,
+        max_planes: int = 6,
+        ransac_iterations: int = 60,
+        jump_ratios: tuple[float, ...] = (0.01, 0.03),
+        crease_deg: float | None = 40.0,
+        merge_px: int = 0,
+        min_segment_px: int = 6,
+        nms_iou: float = 0.7,
+        max_count: int = 100,
+        seed: int = 0,
+    ) -> None:
+        self.width = width
+        self.depth_max_m = depth_max_m
+        self.plane_distance_m = plane_distance_m
+        self.plane_min_share = plane_min_share
+        self.plane_min_extent_m = plane_min_extent_m
+        self.max_planes = max_planes
+        self.ransac_iterations = ransac_iterations
+        self.jump_ratios = tuple(jump_ratios)
+        self.crease_deg = crease_deg
+        self.merge_px = merge_px
+        self.min_segment_px = min_segment_px
+        self.nms_iou = nms_iou
+        self.max_count = max_count
+        self.seed = seed
+
+    def propose(self, frame: Frame) -> Proposals:
+        depth, small = downscaled_depth(frame.depth_m, frame.intrinsics, self.width)
+        valid = (depth > 0) & (depth < self.depth_max_m)
+        points = backproject(depth, small.K)
+        rest = valid & ~self.structure(points, valid)
+        creases = normal_edges(points, valid, self.crease_deg) if self.crease_deg else None
+        masks = []
+        for ratio in self.jump_ratios:
+            cuts = [depth_edges(depth, ratio)]
+            if creases is not None:
+                cuts.append(cuts[0] | creases)
+            for cut in cuts:
+                masks.append((rest & ~cut, 1.0))
+                if self.merge_px > 0:
+                    # Touching segments merged: groups, and objects split by a seam.
+                    kernel = np.ones((2 * self.merge_px + 1,) * 2, np.uint8)
+                    grown = cv2.dilate((rest & ~cut).astype(np.uint8), kernel) > 0
+                    masks.append((grown & rest, 0.9))
+        scale = frame.intrinsics.width / small.width
+        boxes, scores = [], []
+        for mask, weight in masks:
+            b, s = segment_boxes(mask, depth, frame.depth_m, scale, self.min_segment_px)
+            boxes.append(b)
+            scores.append(weight * s)
+        return finished(
+            np.concatenate(boxes),
+            np.concatenate(scores),
+            frame.intrinsics.width,
+            frame.intrinsics.height,
+            self.nms_iou,
+            self.max_count,
+        )
+
+    def structure(self, points: np.ndarray, valid: np.ndarray) -> np.ndarray:
+        """HxW mask of the pixels on large planes (floor, walls, table tops)."""
+        import open3d as o3d
+
+        h, w = valid.shape
+        flat = np.flatnonzero(valid)
+        mask = np.zeros(h * w, dtype=bool)
+        if len(flat) < 3:
+            return mask.reshape(h, w)
+        o3d.utility.random.seed(self.seed)
+        cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points.reshape(-1, 3)[flat]))
+        remaining = np.arange(len(flat))
+        least = max(3, int(self.plane_min_share * len(flat)))
+        for _ in range(self.max_planes):
+            if len(remaining) < least:
+                break
+            part = cloud.select_by_index(remaining)
+            _, inliers = part.segment_plane(
+                self.plane_distance_m, 3, self.ransac_iterations, probability=0.9999
+            )
+            inliers = np.asarray(inliers, dtype=np.int64)
+            if len(inliers) < least:
+                break
+            chosen = remaining[inliers]
+            if minor_extent_m(np.asarray(cloud.points)[chosen]) >= self.plane_min_extent_m:
+                mask[flat[chosen]] = True
+            remaining = np.delete(remaining, inliers)
+        return mask.reshape(h, w)
+
+
+def minor_extent_m(points: np.ndarray) -> float:
+    """The smaller in-plane extent (m) of planar points (a uniform spread of width w has
+    standard deviation w / sqrt(12))."""
+    sample = points[:: max(1, len(points) // 2000)]
+    spread = np.linalg.svd(sample - sample.mean(axis=0), compute_uv=False) / np.sqrt(len(sample))
+    return float(np.sqrt(12.0) * spread[1]) if len(spread) > 1 else 0.0
+
+
+def depth_edges(depth_m: np.ndarray, ratio: float) -> np.ndarray:
+    """HxW mask of the far side of depth jumps above ``ratio`` of the depth: the background
+    pixel is cut, so the object in front keeps its whole silhouette."""
+    return far_sides(depth_m, np.diff(depth_m, axis=1), np.diff(depth_m, axis=0), ratio)
+
+
+def far_sides(depth_m: np.ndarray, jump_x: np.ndarray, jump_y: np.ndarray, ratio: float):
+    """Mark, for every 4-neighbour jump beyond ``ratio`` of the nearer depth, its farther pixel."""
+    edges = np.zeros(depth_m.shape, dtype=bool)
+    near_x = np.minimum(depth_m[:, 1:], depth_m[:, :-1])
+    near_y = np.minimum(depth_m[1:], depth_m[:-1])
+    big_x = np.abs(jump_x) > ratio * near_x
+    big_y = np.abs(jump_y) > ratio * near_y
+    edges[:, 1:] |= big_x & (jump_x > 0)
+    edges[:, :-1] |= big_x & (jump_x < 0)
+    edges[1:] |= big_y & (jump_y > 0)
+    edges[:-1] |= big_y & (jump_y < 0)
+    return edges
+
+
+def normal_edges(points: np.ndarray, valid: np.ndarray, angle_deg: float) -> np.ndarray:
+    """HxW mask of creases: pixels whose surface normal turns by more than ``angle_deg`` from a
+    4-neighbour's (an object's face standing on a table top, two faces of a box)."""
+    step = 2  # a wider baseline than one pixel keeps depth noise out of the normals
+    du = np.zeros_like(points)
+    dv = np.zeros_like(points)
+    du[:, step:-step] = points[:, 2 * step :] - points[:, : -2 * step]
+    dv[step:-step] = points[2 * step :] - points[: -2 * step]
+    normals = np.cross(du, dv)
+    length = np.linalg.norm(normals, axis=2)
+    ok = valid & (length > 0)
+    ok[:, :step] = ok[:, -step:] = False
+    ok[:step] = ok[-step:] = False
+    normals /= np.where(length > 0, length, 1.0)[..., None]
+    cos_limit = np.cos(np.radians(angle_deg))
+    depth = points[..., 2]
+    # A crease is cut on its far side too, as a depth jump is: a 1 here marks "turned".
+    turn_x = ok[:, 1:] & ok[:, :-1]
+    turn_x &= np.einsum("hwc,hwc->hw", normals[:, 1:], normals[:, :-1]) < cos_limit
+    turn_y = ok[1:] & ok[:-1]
+    turn_y &= np.einsum("hwc,hwc->hw", normals[1:], normals[:-1]) < cos_limit
+    jump_x = np.where(turn_x, np.sign(np.diff(depth, axis=1)) * 1e9, 0.0)
+    jump_y = np.where(turn_y, np.sign(np.diff(depth, axis=0)) * 1e9, 0.0)
+    return far_sides(depth, jump_x, jump_y, 0.0)
+
+
+def segment_boxes(
+    mask: np.ndarray, depth_m: np.ndarray, full_depth_m: np.ndarray, scale: float, min_px: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """Full-resolution boxes (N,4, pixel edges) and scores of the connected components of the
+    downscaled ``mask``.
+
+    Each box is refined at full resolution (the downscaled grid alone misplaces an edge by up
+    to ``scale`` pixels, enough to lose a thin object to the size filter): the full-resolution
+    pixels near the segment whose depth lies in the segment's depth range. The score is the
+    share of its box a segment fills: compact blobs (objects) over thin, sprawling ones.
+    """
+    count, labels, stats, _ = cv2.connectedComponentsWithStats(
+        mask.astype(np.uint8), connectivity=4
+    )
+    boxes, scores = [], []
+    h_small, w_small = mask.shape
+    h_full, w_full = full_depth_m.shape
+    kernel = np.ones((3, 3), np.uint8)
+    for label in np.flatnonzero(stats[:, cv2.CC_STAT_AREA] >= min_px):
+        if label == 0:
+            continue
+        x, y, w, h, area = stats[label]
+        # A window one downscaled pixel wider than the segment on each side.
+        xs0, ys0 = max(0, x - 1), max(0, y - 1)
+        xs1, ys1 = min(w_small, x + w + 1), min(h_small, y + h + 1)
+        segment = labels[ys0:ys1, xs0:xs1] == label
+        near, far = np.percentile(depth_m[ys0:ys1, xs0:xs1][segment], (2, 98))
+        x0, y0 = int(round(xs0 * scale)), int(round(ys0 * scale))
+        x1, y1 = min(w_full, int(round(xs1 * scale))), min(h_full, int(round(ys1 * scale)))
+        support = cv2.resize(
+            cv2.dilate(segment.astype(np.uint8), kernel),
+            (x1 - x0, y1 - y0),
+            interpolation=cv2.INTER_NEAREST,
+        )
+        window = full_depth_m[y0:y1, x0:x1]
+        margin = 0.02 + 0.02 * far
+        hits = (support > 0) & (window > near - margin) & (window < far + margin)
+        rows, cols = np.flatnonzero(hits.any(axis=1)), np.flatnonzero(hits.any(axis=0))
+        if len(rows) == 0:
+            continue
+        boxes.append((x0 + cols[0], y0 + rows[0], x0 + cols[-1] + 1, y0 + rows[-1] + 1))
+        scores.append(area / max(w * h, 1))
+    return np.array(boxes, np.float32).reshape(-1, 4), np.array(scores, np.float32)

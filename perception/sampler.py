@@ -1,0 +1,124 @@
+"""Triplets for the embedding: anchor, its associated box in another frame, and a box of the
+anchor's own frame that does not overlap it (a different object, whatever it is).
+
+A step samples a location (a frame) and the frames near it in pose (its co-visible partners),
+as the paper's batches do, and draws triplets among the pairs inside that set of frames, adding
+locations until the step has at least ``min_crops`` distinct proposals.
+"""
+
+from __future__ import annotations
+
+from collections import defaultdict
+from dataclasses import dataclass
+
+import numpy as np
+
+from perception.association import Pairs
+from perception.table import ProposalTable
+
+
+@dataclass(frozen=True, eq=False)
+class Triplets:
+    """(T,) proposal ids of anchors, positives and negatives, and the frames of the step."""
+
+    anchor: np.ndarray
+    positive: np.ndarray
+    negative: np.ndarray
+    frames: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.anchor)
+
+    @property
+    def ids(self) -> np.ndarray:
+        """The distinct proposals of the step, sorted."""
+        return np.unique(np.concatenate([self.anchor, self.positive, self.negative]))
+
+
+class TripletSampler:
+    """Draws a step's triplets from the associated pairs of a sequence."""
+
+    def __init__(
+        self,
+        table: ProposalTable,
+        pairs: Pairs,
+        frame_pairs: np.ndarray,
+        frames_per_step: int = 24,
+        min_crops: int = 64,
+        max_triplets: int = 64,
+    ) -> None:
+        self.table = table
+        self.pairs = pairs
+        self.frames_per_step = frames_per_step
+        self.min_crops = min_crops
+        self.max_triplets = max_triplets
+        self.first_id = table.first_id
+        self._pairs_of: dict[int, list[int]] = defaultdict(list)
+        for n, (fa, fb) in enumerate(zip(pairs.frame_a, pairs.frame_b)):
+            self._pairs_of[int(fa)].append(n)
+            self._pairs_of[int(fb)].append(n)
+        self._partners: dict[int, set[int]] = defaultdict(set)
+        for fa, fb in frame_pairs:
+            self._partners[int(fa)].add(int(fb))
+            self._partners[int(fb)].add(int(fa))
+        self._apart: dict[int, np.ndarray] = {}
+        self.locations = np.array(
+            sorted(f for f in self._pairs_of if self._has_negatives(f)), np.int64
+        )
+        if len(self.locations) == 0:
+            raise ValueError("no frame has both an associated pair and a non-overlapping box")
+
+    def negatives_of(self, proposal: int) -> np.ndarray:
+        """Proposal ids of the same frame whose boxes do not overlap ``proposal``'s at all."""
+        frame = int(self.table.frame[proposal])
+        apart = self._apart_matrix(frame)
+        return self.first_id[frame] + np.flatnonzero(apart[proposal - self.first_id[frame]])
+
+    def sample(self, rng: np.random.Generator) -> Triplets:
+        anchors, positives, negatives, frames = [], [], [], set()
+        crops: set[int] = set()
+        for _ in range(8):  # locations added until the step is big enough
+            location = int(rng.choice(self.locations))
+            partners = sorted(self._partners[location])
+            take = min(len(partners), self.frames_per_step - 1)
+            chosen = {location, *(int(p) for p in rng.choice(partners, take, replace=False))}
+            frames |= chosen
+            for n in sorted({n for f in chosen for n in self._pairs_of[f]}):
+                if self.pairs.frame_a[n] not in frames or self.pairs.frame_b[n] not in frames:
+                    continue
+                a, b = int(self.pairs.a[n]), int(self.pairs.b[n])
+                for anchor, positive in ((a, b), (b, a)):
+                    options = self.negatives_of(anchor)
+                    if len(options):
+                        anchors.append(anchor)
+                        positives.append(positive)
+                        negatives.append(int(rng.choice(options)))
+            if len(anchors) > self.max_triplets:
+                keep = np.sort(rng.choice(len(anchors), self.max_triplets, replace=False))
+                anchors, positives, negatives = (
+                    [x[i] for i in keep] for x in (anchors, positives, negatives)
+                )
+            crops = set(anchors) | set(positives) | set(negatives)
+            if len(crops) >= self.min_crops:
+                break
+        return Triplets(
+            np.array(anchors, np.int64),
+            np.array(positives, np.int64),
+            np.array(negatives, np.int64),
+            np.array(sorted(frames), np.int64),
+        )
+
+    def _has_negatives(self, frame: int) -> bool:
+        return bool(self._apart_matrix(frame).any())
+
+    def _apart_matrix(self, frame: int) -> np.ndarray:
+        if frame not in self._apart:
+            boxes = self.table.boxes_of(frame).astype(np.float64)
+            overlap_w = np.minimum(boxes[:, None, 2], boxes[None, :, 2]) - np.maximum(
+                boxes[:, None, 0], boxes[None, :, 0]
+            )
+            overlap_h = np.minimum(boxes[:, None, 3], boxes[None, :, 3]) - np.maximum(
+                boxes[:, None, 1], boxes[None, :, 1]
+            )
+            self._apart[frame] = (overlap_w <= 0) | (overlap_h <= 0)
+        return self._apart[frame]

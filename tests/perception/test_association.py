@@ -1,0 +1,141 @@
+import numpy as np
+import pytest
+
+from mapping.frame import Intrinsics
+from mapping.geometry import box_iou, make_T
+from perception.association import (
+    AssociationRule,
+    BoxPoints,
+    DepthView,
+    associate,
+    associate_pair,
+    covisible_pairs,
+    matched,
+    projected_boxes,
+)
+from tests.perception.scene import pose, render
+
+FLAT = Intrinsics(width=200, height=200, fx=100.0, fy=100.0, cx=99.5, cy=99.5)
+
+
+def _flat_view(x_m: float) -> DepthView:
+    """A camera at x looking at a wall 2 m ahead (depth 2 m everywhere), full resolution."""
+    T = make_T(np.eye(3), np.array([x_m, 0.0, 0.0]))
+    return DepthView(np.full((200, 200), 2.0, np.float32), FLAT, 1.0, T)
+
+
+def test_paper_rule_on_a_hand_built_case_gives_the_papers_result():
+    # Moving the camera 0.2 m right moves a point 2 m away 100 * 0.2 / 2 = 10 px left.
+    view_k, view_l = _flat_view(0.0), _flat_view(0.2)
+    boxes_k = np.array([[100, 100, 140, 140], [20, 20, 60, 60]], np.float32)
+    boxes_l = np.array(
+        [
+            [90, 100, 130, 140],  # the projection exactly: IoU 1
+            [120, 100, 160, 140],  # overlaps the projection at IoU 400/2800 = 0.143 > 0.1
+            [0, 150, 40, 190],  # overlaps nothing
+        ],
+        np.float32,
+    )
+    rule = AssociationRule.paper()
+    points_k = BoxPoints(view_k, boxes_k, rule.foreground_m)
+    projected, exists, _ = projected_boxes(points_k, view_k.T_world_cam, view_l)
+    np.testing.assert_allclose(projected[0], [90, 100, 130, 140])
+    np.testing.assert_allclose(projected[1], [10, 20, 50, 60])
+    assert exists.all()
+    points_l = BoxPoints(view_l, boxes_l, rule.foreground_m)
+    i, j, iou = associate_pair(points_k, points_l, view_k, view_l, boxes_k, boxes_l, rule)
+    # Box 0 matches both l boxes above 0.1: only the highest-IoU pair is kept. Box 1's
+    # projection [10,20,50,60] overlaps none of l's boxes.
+    assert list(zip(i, j)) == [(0, 0)]
+    np.testing.assert_allclose(iou, [1.0])
+
+
+def _associated(view_k, view_l, boxes_k, boxes_l, rule):
+    return associate_pair(
+        BoxPoints(view_k, boxes_k, rule.foreground_m),
+        BoxPoints(view_l, boxes_l, rule.foreground_m),
+        view_k,
+        view_l,
+        boxes_k,
+        boxes_l,
+        rule,
+    )
+
+
+def test_paper_rule_keeps_a_weak_match_above_its_threshold():
+    view_k, view_l = _flat_view(0.0), _flat_view(0.2)
+    boxes_k = np.array([[100, 100, 140, 140]], np.float32)
+    boxes_l = np.array([[120, 100, 160, 140]], np.float32)  # IoU 0.143 with the projection
+    i, j, iou = _associated(view_k, view_l, boxes_k, boxes_l, AssociationRule.paper())
+    assert list(zip(i, j)) == [(0, 0)]
+    assert iou[0] == pytest.approx(400 / 2800)
+    # The improved rule asks for more overlap.
+    assert len(_associated(view_k, view_l, boxes_k, boxes_l, AssociationRule())[0]) == 0
+
+
+def test_greedy_and_mutual_matching():
+    iou = np.array([[0.9, 0.5], [0.8, 0.2]])
+    i, j = matched(iou, 0.1, mutual=False)
+    assert sorted(zip(i, j)) == [(0, 0), (1, 1)]
+    i, j = matched(iou, 0.1, mutual=True)
+    assert list(zip(i, j)) == [(0, 0)]
+
+
+def test_projected_box_equals_the_renderers_visible_box():
+    T_k, T_l = pose(0.0, 0.0, 0.0), pose(0.3, -0.4, 12.0)
+    frame_k, instance_k = render(T_k, 0)
+    frame_l, _ = render(T_l, 1)
+    view_k = DepthView.of(frame_k.depth_m, frame_k.intrinsics, T_k, 320)
+    view_l = DepthView.of(frame_l.depth_m, frame_l.intrinsics, T_l, 320)
+    visible_l = {b.instance_id: b.box_xyxy_px for b in frame_l.boxes}
+    for box in frame_k.boxes:
+        # Only the object's own pixels: the renderer's mask stands in for the foreground.
+        mask = np.where(instance_k == box.instance_id, frame_k.depth_m, 0.0).astype(np.float32)
+        own = DepthView(mask, view_k.intrinsics, 1.0, T_k)
+        points = BoxPoints(own, np.array([box.box_xyxy_px]), None)
+        projected, exists, _ = projected_boxes(points, T_k, view_l, occlusion=(0.05, 0.03))
+        assert exists[0]
+        np.testing.assert_allclose(projected[0], visible_l[box.instance_id], atol=3.0)
+
+
+@pytest.mark.parametrize("rule", [AssociationRule(), AssociationRule.paper()])
+def test_two_rendered_frames_recover_the_true_pairs(rule):
+    poses = [pose(0.0, 0.0, 0.0), pose(0.4, 0.3, -10.0)]
+    frames = [render(T, n)[0] for n, T in enumerate(poses)]
+    views = [DepthView.of(f.depth_m, f.intrinsics, f.T_world_cam, 160) for f in frames]
+    boxes = [np.array([b.box_xyxy_px for b in f.boxes], np.float32) for f in frames]
+    ids = [[b.instance_id for b in f.boxes] for f in frames]
+    assert sorted(ids[0]) == sorted(ids[1]) == [1, 2, 3]
+    frame_pairs = covisible_pairs(views, min_overlap=0.3)
+    assert frame_pairs.tolist() == [[0, 1]]
+    pairs = associate(views, boxes, [0, len(boxes[0])], frame_pairs, rule)
+    instance_of = ids[0] + ids[1]
+    found = sorted((instance_of[a], instance_of[b]) for a, b in zip(pairs.a, pairs.b))
+    assert found == [(1, 1), (2, 2), (3, 3)]
+
+
+def test_frames_facing_away_are_not_paired():
+    poses = [pose(0.0, 0.0, 0.0), pose(0.0, 0.0, 180.0)]
+    frames = [render(T, n)[0] for n, T in enumerate(poses)]
+    views = [DepthView.of(f.depth_m, f.intrinsics, f.T_world_cam, 80) for f in frames]
+    assert len(covisible_pairs(views)) == 0
+
+
+def test_an_occluded_box_is_not_projected():
+    # A near wall (1 m) in frame l hides everything the 2 m wall of frame k shows.
+    view_k = _flat_view(0.0)
+    near = DepthView(np.full((200, 200), 1.0, np.float32), FLAT, 1.0, view_k.T_world_cam)
+    points = BoxPoints(view_k, np.array([[80, 80, 120, 120]], np.float32), 0.3)
+    _, exists, _ = projected_boxes(points, view_k.T_world_cam, near, (0.05, 0.03), 0.5)
+    assert not exists[0]
+    _, exists, _ = projected_boxes(points, view_k.T_world_cam, near)
+    assert exists[0]  # the paper's rule has no occlusion check
+
+
+def test_box_iou_of_projection_is_symmetric_for_the_improved_rule():
+    view_k, view_l = _flat_view(0.0), _flat_view(0.2)
+    boxes_k = np.array([[100, 100, 140, 140]], np.float32)
+    boxes_l = np.array([[90, 100, 130, 140]], np.float32)
+    i, j, iou = _associated(view_k, view_l, boxes_k, boxes_l, AssociationRule())
+    assert list(zip(i, j)) == [(0, 0)]
+    assert iou[0] == pytest.approx(box_iou(boxes_l, boxes_l)[0, 0])

@@ -1,0 +1,60 @@
+import numpy as np
+import pytest
+
+from mapping.frame import BoxAnnotation
+from perception.association import Pairs
+from perception.evaluation import association_scores, covered, gt_instances, retrieval_r1
+from perception.table import ProposalTable
+
+
+def _ann(box, i, ignored=False):
+    return BoxAnnotation(box, i, "can", 1, ignored=ignored)
+
+
+def test_proposals_take_the_instance_they_overlap():
+    annotations = [_ann((0, 0, 10, 10), 4), _ann((50, 50, 60, 60), 5, ignored=True)]
+    boxes = np.array([[0, 0, 10, 9], [0, 0, 30, 30], [50, 50, 60, 61]], np.float32)
+    assert gt_instances(boxes, annotations).tolist() == [4, 0, -1]
+    assert covered(boxes, annotations) == (1, 1)
+
+
+def _table(frames, instances):
+    n = len(frames)
+    return ProposalTable(
+        np.array(frames),
+        np.array([""] * n, dtype=object),
+        np.tile(np.array([[0, 0, 10, 10]], np.float32), (n, 1)),
+        np.ones(n, np.float32),
+        np.array(instances),
+        max(frames) + 1,
+    )
+
+
+def _pairs(rows):
+    a, b, fa, fb = (np.array(c) for c in zip(*rows))
+    return Pairs(a, b, fa, fb, np.ones(len(rows), np.float32))
+
+
+def test_association_precision_and_recall_by_hand():
+    # Frame 0: proposals 0 (inst 1), 1 (inst 2), 2 (background); frame 1: 3 (1), 4 (2), 5 (-1).
+    table = _table([0, 0, 0, 1, 1, 1], [1, 2, 0, 1, 2, -1])
+    pairs = _pairs([(0, 3, 0, 1), (1, 3, 0, 1), (2, 5, 0, 1), (2, 4, 0, 1)])
+    scores = association_scores(pairs, np.array([[0, 1]]), table)
+    # Judged: (0,3) right, (1,3) wrong, (2,4) wrong; (2,5) has an ignored proposal.
+    assert scores["precision"] == pytest.approx(1 / 3)
+    assert scores["recall"] == pytest.approx(1 / 2)  # instance 1 linked, instance 2 not
+    assert scores["true_pairs"] == 2 and scores["pairs_judged"] == 3
+
+
+def test_true_pairs_count_an_instance_once_per_frame_pair():
+    table = _table([0, 0, 1], [7, 7, 7])
+    scores = association_scores(_pairs([(0, 2, 0, 1)]), np.array([[0, 1]]), table)
+    assert scores["recall"] == 1.0 and scores["precision"] == 1.0
+
+
+def test_retrieval_r1_counts_background_neighbours_as_misses():
+    gallery = np.array([[1.0, 0.0], [0.0, 1.0], [0.7, 0.7]])
+    gallery_instance = np.array([1, 2, 0])
+    query = np.array([[0.95, 0.05], [0.6, 0.8], [0.0, 1.0]])
+    assert retrieval_r1(query, np.array([1, 2, 0]), gallery, gallery_instance) == 0.5
+    assert retrieval_r1(query, np.array([0, 0, 0]), gallery, gallery_instance) is None

@@ -1,0 +1,62 @@
+import numpy as np
+
+from mapping.frame import BoxAnnotation
+from perception.geometric import GeometricProposals, depth_edges
+from perception.proposals import GtProposals, finished, large_enough, nms_keep
+from tests.perception.scene import pose, render
+
+
+def test_size_filter_scales_with_resolution():
+    # 100x75 at 1920x1080 is 33.3x33.3 at 640x480.
+    boxes = np.array([[0, 0, 34, 34], [0, 0, 33, 34], [0, 0, 34, 33]], np.float32)
+    assert large_enough(boxes, 640, 480).tolist() == [True, False, False]
+    assert large_enough(boxes * 3, 1920, 1440).tolist() == [True, False, False]
+
+
+def test_finished_clips_filters_suppresses_and_caps():
+    boxes = np.array(
+        [[-10, 0, 60, 60], [0, 0, 58, 60], [100, 100, 110, 110], [200, 200, 260, 260]], np.float32
+    )
+    scores = np.array([0.9, 0.8, 0.99, 0.5], np.float32)
+    out = finished(boxes, scores, 640, 480, nms_iou=0.7, max_count=10)
+    np.testing.assert_allclose(out.boxes_xyxy_px, [[0, 0, 60, 60], [200, 200, 260, 260]])
+    assert out.scores.tolist() == [np.float32(0.9), np.float32(0.5)]
+    assert len(finished(boxes, scores, 640, 480, 0.7, max_count=1)) == 1
+
+
+def test_nms_keeps_the_best_of_overlapping_boxes():
+    boxes = np.array([[0, 0, 10, 10], [1, 0, 11, 10], [20, 20, 30, 30]], np.float32)
+    assert nms_keep(boxes, np.array([0.5, 0.9, 0.1]), 0.5).tolist() == [1, 2]
+
+
+def test_gt_proposals_are_the_boxes_over_the_size_filter():
+    frame, _ = render(pose(0.0, 0.0, 0.0))
+    small = BoxAnnotation((0, 0, 5, 5), 9, "can", 1, ignored=True)
+    frame = type(frame)(**{**frame.__dict__, "boxes": frame.boxes + (small,)})
+    out = GtProposals().propose(frame)
+    assert len(out) == 3
+    assert set(map(tuple, out.boxes_xyxy_px.tolist())) == {b.box_xyxy_px for b in frame.boxes[:3]}
+
+
+def test_geometric_proposals_find_every_object_of_a_rendered_scene():
+    for T in (pose(0.0, 0.0, 0.0), pose(0.5, 0.6, -20.0), pose(0.2, -0.5, 15.0)):
+        frame, _ = render(T)
+        out = GeometricProposals(width=160).propose(frame)
+        assert 0 < len(out) <= 100
+        from mapping.geometry import box_iou
+
+        gt = np.array([b.box_xyxy_px for b in frame.boxes])
+        assert (box_iou(gt, out.boxes_xyxy_px).max(axis=1) >= 0.5).all()
+
+
+def test_geometric_proposals_of_a_frame_without_depth_are_empty():
+    frame, _ = render(pose(0.0, 0.0, 0.0))
+    blank = type(frame)(**{**frame.__dict__, "depth_m": np.zeros_like(frame.depth_m)})
+    assert len(GeometricProposals().propose(blank)) == 0
+
+
+def test_depth_edges_mark_only_the_far_side():
+    depth = np.full((4, 6), 1.0, np.float32)
+    depth[:, 3:] = 2.0
+    edges = depth_edges(depth, 0.05)
+    assert edges[:, 3].all() and not edges[:, 2].any()

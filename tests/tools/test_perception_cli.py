@@ -1,0 +1,161 @@
+"""The perception stages on run folders: propose, associate, train, embed."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from rich.console import Console
+
+from tools import cli
+
+
+@pytest.fixture(scope="module")
+def quick_config(tmp_path_factory):
+    path = tmp_path_factory.mktemp("cfg") / "quick.yaml"
+    path.write_text(
+        "perception:\n"
+        "  embedding: {steps: 6, checkpoint_every: 3, min_crops: 8, frames_per_step: 4,"
+        " crop_px: 32, width: 8}\n"
+    )
+    return path
+
+
+@pytest.fixture(scope="module")
+def scans(perception_world, tmp_path_factory, quick_config):
+    """Both scans mapped with their poses and carried through every perception stage."""
+    runs = tmp_path_factory.mktemp("runs")
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(cli, "console", Console(force_terminal=False, width=200))
+        for scan in ("1", "2"):
+            out = runs / f"g{scan}"
+            for args in (
+                ("map", perception_world / f"grid_{scan}", "--out", out, "--poses", "gt"),
+                ("propose", out),
+                ("associate", out),
+            ):
+                with pytest.raises(SystemExit) as exited:
+                    cli.main([str(a) for a in args])
+                assert exited.value.code == 0, args
+        for args in (
+            ("-c", quick_config, "train", runs / "g1"),
+            ("-c", quick_config, "embed", runs / "g1"),
+            ("-c", quick_config, "embed", runs / "g2", "--model", runs / "g1" / "embedder.pt",
+             "--gallery", runs / "g1"),
+        ):  # fmt: skip
+            with pytest.raises(SystemExit) as exited:
+                cli.main([str(a) for a in args])
+            assert exited.value.code == 0, args
+    return runs
+
+
+def test_every_stage_writes_its_files_and_metrics(scans):
+    g1, g2 = scans / "g1", scans / "g2"
+    written = ("proposals.csv", "frame_pairs.csv", "pairs.csv", "embedder.pt", "run.json")
+    for name in (*written, "training_curve.png", "checkpoints/last.pt", "embeddings.npy"):
+        assert (g1 / name).is_file(), name
+    m = json.loads((g1 / "metrics.json").read_text())
+    assert m["mapping"]["mode"] == "gt"
+    assert 0.0 <= m["proposals"]["recall_iou50"] <= 1.0 and m["proposals"]["gt_boxes"] > 0
+    assert m["proposals"]["per_frame_max"] <= 100
+    a = m["association"]
+    assert a["pose_source"] == "gt" and a["pairs"] > 0
+    assert 0.0 <= a["precision"] <= 1.0 and 0.0 <= a["recall"] <= 1.0
+    assert m["embedding"]["steps"] == 6 and m["embedding"]["kind"] == "cnn"
+    rows = (g1 / "proposals.csv").read_text().splitlines()
+    vectors = np.load(g1 / "embeddings.npy")
+    assert vectors.shape == (len(rows) - 1, 128)
+    np.testing.assert_allclose(np.linalg.norm(vectors, axis=1), 1.0, atol=1e-5)
+    e2 = json.loads((g2 / "metrics.json").read_text())["embedding"]
+    assert 0.0 <= e2["retrieval_r1"] <= 1.0 and 0.0 <= e2["retrieval_r1_untrained"] <= 1.0
+
+
+def test_association_is_scored_per_pose_source(ssod, scans, perception_world, tmp_path):
+    out = tmp_path / "est"
+    code, _, _ = ssod("map", perception_world / "grid_1", "--out", out, "--poses", "refine")
+    assert code == 0
+    assert ssod("propose", out)[0] == 0
+    code, stdout, _ = ssod("associate", out, "--rule", "paper")
+    assert code == 0 and "paper" in stdout
+    a = json.loads((out / "metrics.json").read_text())["association"]
+    assert a["pose_source"] == "refine" and set(a["per_pose_source"]) == {"refine", "gt"}
+    assert a["rule"] == "paper"
+
+
+def test_training_resumes_from_its_checkpoint(ssod, scans, quick_config, tmp_path):
+    import shutil
+
+    run_dir = tmp_path / "g1"
+    shutil.copytree(scans / "g1", run_dir)
+    more = tmp_path / "more.yaml"
+    more.write_text(quick_config.read_text().replace("steps: 6", "steps: 9"))
+    code, _, _ = ssod("-c", more, "train", run_dir, "--resume")
+    assert code == 0
+    m = json.loads((run_dir / "metrics.json").read_text())["embedding"]
+    assert m["steps"] == 9
+    import torch
+
+    state = torch.load(run_dir / "checkpoints" / "last.pt", weights_only=False)
+    assert state["step"] == 9 and len(state["losses"]) == 9
+
+
+def short_tum_copy(scene, out, frames: int):
+    """The first ``frames`` frames of a synthetic scene as a TUM folder (images linked)."""
+    out.mkdir()
+    for name, folder in (("rgb", "jpg_rgb"), ("depth", "high_res_depth")):
+        (out / name).symlink_to(scene / folder)
+    for name in ("rgb.txt", "depth.txt", "groundtruth.txt"):
+        lines = (scene / name).read_text().splitlines()
+        body = [x for x in lines if not x.startswith("#")][:frames]
+        text = "\n".join(body).replace("jpg_rgb/", "rgb/").replace("high_res_depth/", "depth/")
+        (out / name).write_text(text + "\n")
+    (out / "intrinsics.yaml").write_text((scene / "intrinsics.yaml").read_text())
+    return out
+
+
+def test_the_paper_path_runs_with_random_weights(ssod, perception_world, tmp_path):
+    sequence = short_tum_copy(perception_world / "grid_1", tmp_path / "short", 10)
+    run_dir = tmp_path / "run"
+    code, _, err = ssod("propose", run_dir, "--sequence", sequence, "--source", "gt")
+    assert code == 0, err
+    cfg = tmp_path / "frcnn.yaml"
+    cfg.write_text(
+        "perception:\n"
+        "  proposals: {source: rpn, rpn_weights: random, rpn_min_size: 64, max_per_frame: 10}\n"
+        "  embedding: {kind: frcnn, frcnn_weights: random, frcnn_min_size: 64, steps: 2,"
+        " min_crops: 8, frames_per_step: 3, max_triplets: 8}\n"
+    )
+    for stage in ("propose", "associate", "train", "embed"):
+        code, stdout, err = ssod("-c", cfg, stage, run_dir)
+        if stage == "train" and code == 2 and "no frame has" in err:
+            pytest.skip("random RPN boxes gave no associated pair to train on")
+        assert code == 0, (stage, stdout, err)
+    m = json.loads((run_dir / "metrics.json").read_text())
+    assert m["proposals"]["source"] == "rpn" and m["embedding"]["kind"] == "frcnn"
+
+
+def test_stages_refuse_a_folder_that_is_not_a_run(ssod, tmp_path):
+    code, _, err = ssod("propose", tmp_path)
+    assert code == 2 and "run.json" in err and len(err.strip().splitlines()) == 1
+    (tmp_path / "run.json").write_text(json.dumps({"sequence": str(tmp_path)}))
+    code, _, err = ssod("associate", tmp_path)
+    assert code == 2 and err.startswith("error:")
+
+
+def test_associate_needs_proposals_first(ssod, perception_world, tmp_path):
+    code, _, _ = ssod("propose", tmp_path / "r", "--sequence", perception_world / "grid_1")
+    assert code == 0
+    (tmp_path / "r" / "proposals.csv").unlink()
+    code, _, err = ssod("associate", tmp_path / "r")
+    assert code == 2 and "proposals.csv" in err and "missing" in err
+
+
+def test_a_corrupt_pairs_file_is_one_line(ssod, scans, tmp_path):
+    import shutil
+
+    run_dir = tmp_path / "g1"
+    shutil.copytree(scans / "g1", run_dir)
+    (run_dir / "pairs.csv").write_text("a,b,frame_a,frame_b,iou\n1,2,x\n")
+    code, _, err = ssod("train", run_dir)
+    assert code == 2 and "pairs.csv:2:" in err and len(err.strip().splitlines()) == 1

@@ -1,0 +1,544 @@
+"""The perception stages on a run folder: ``propose``, ``associate``, ``train``, ``embed``.
+
+Each stage reads what the earlier ones wrote (``run.json`` names the sequence), writes its own
+files atomically and merges its figures into ``metrics.json``, so any stage reruns alone:
+
+- propose: ``proposals.csv``; metrics ``proposals.*``;
+- associate: ``frame_pairs.csv``, ``pairs.csv``; metrics ``association.*``, per pose source;
+- train: ``embedder.pt``, ``training_curve.png``, ``checkpoints/last.pt``; ``embedding.*``;
+- embed: ``embeddings.npy``; with a gallery run, ``embedding.retrieval_r1`` (trained and
+  untrained network side by side).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from mapping import imageio
+from mapping.errors import InputError
+from mapping.sequence import Sequence
+from mapping.trajectory import read_tum_trajectory
+from perception.association import AssociationRule, DepthView, associate, covisible_pairs
+from perception.crops import CropBank, crop_bank
+from perception.embedder import BoxBatch, CnnEmbedder, Embedder, FrcnnEmbedder, rebuilt
+from perception.evaluation import association_scores, covered, gt_instances, retrieval_r1
+from perception.frcnn import RANDOM, device_of
+from perception.geometric import GeometricProposals
+from perception.proposals import GtProposals, ProposalSource
+from perception.sampler import TripletSampler
+from perception.table import (
+    EMBEDDINGS,
+    FRAME_PAIRS,
+    NO_ANNOTATIONS,
+    PAIRS,
+    PROPOSALS,
+    ProposalTable,
+    read_frame_pairs,
+    read_pairs,
+    write_frame_pairs,
+    write_pairs,
+)
+from perception.training import Trainer, TrainingSettings, embed_all
+from tools.config import EmbeddingConfig, PerceptionConfig, SsodConfig
+from tools.runs import merge_metrics, read_metrics, run_sequence, write_config
+
+Progress = Callable[..., None]
+EMBEDDER = "embedder.pt"
+CHECKPOINT = Path("checkpoints") / "last.pt"
+
+
+# ---- factories: config in, components with plain keyword arguments out ----
+
+
+def proposal_source(cfg: PerceptionConfig) -> ProposalSource:
+    p = cfg.proposals
+    if p.source == "gt":
+        return GtProposals(max_count=p.max_per_frame)
+    if p.source == "rpn":
+        from perception.rpn import RpnProposals
+
+        return RpnProposals(
+            weights=_weights(p.rpn_weights),
+            score_thresh=p.rpn_score_thresh,
+            nms_iou=p.nms_iou,
+            max_count=p.max_per_frame,
+            device=p.device,
+            min_size=p.rpn_min_size,
+        )
+    g = p.geometric
+    return GeometricProposals(
+        width=g.width,
+        depth_max_m=g.depth_max_m,
+        plane_distance_m=g.plane_distance_m,
+        plane_min_share=g.plane_min_share,
+        plane_min_extent_m=g.plane_min_extent_m,
+        max_planes=g.max_planes,
+        ransac_iterations=g.ransac_iterations,
+        jump_ratios=tuple(g.jump_ratios),
+        crease_deg=g.crease_deg,
+        merge_px=g.merge_px,
+        min_segment_px=g.min_segment_px,
+        nms_iou=p.nms_iou,
+        max_count=p.max_per_frame,
+    )
+
+
+def association_rule(cfg: PerceptionConfig, rule: str | None = None) -> AssociationRule:
+    a = cfg.association
+    if (rule or a.rule) == "paper":
+        return AssociationRule.paper()
+    return AssociationRule(
+        name="improved",
+        min_iou=a.min_iou,
+        foreground_m=a.foreground_m,
+        occlusion_m=a.occlusion_m,
+        occlusion_share=a.occlusion_share,
+        min_visible=a.min_visible,
+        depth_gap_m=a.depth_gap_m,
+        depth_gap_share=a.depth_gap_share,
+    )
+
+
+def embedder(cfg: EmbeddingConfig) -> Embedder:
+    if cfg.kind == "frcnn":
+        return FrcnnEmbedder(
+            dim=cfg.dim, weights=_weights(cfg.frcnn_weights), min_size=cfg.frcnn_min_size
+        )
+    return CnnEmbedder(dim=cfg.dim, in_channels=4 if cfg.use_depth else 3, width=cfg.width)
+
+
+def training_settings(cfg: EmbeddingConfig) -> TrainingSettings:
+    return TrainingSettings(
+        steps=cfg.steps,
+        lr=cfg.lr,
+        decay=cfg.lr_decay,
+        decay_every=cfg.lr_decay_every,
+        margin=cfg.margin,
+        negatives=cfg.negatives,
+        seed=cfg.seed,
+    )
+
+
+def _weights(path: Path | None) -> str | Path | None:
+    return RANDOM if path is not None and str(path) == RANDOM else path
+
+
+# ---- propose ----
+
+
+def propose(run: Path, config: SsodConfig, progress: Progress | None = None) -> dict:
+    """Proposals of every frame into ``proposals.csv``; their recall against annotations."""
+    run = Path(run)
+    seq = run_sequence(run, config)
+    write_config(run, config)
+    source = proposal_source(config.perception)
+    rows = {k: [] for k in ("frame", "name", "boxes", "score", "gt")}
+    hit = counted = 0
+    seconds = 0.0
+    for i in range(len(seq)):
+        frame = seq.frame(i)
+        started = time.perf_counter()
+        proposals = source.propose(frame)
+        seconds += time.perf_counter() - started
+        rows["frame"].append(np.full(len(proposals), i))
+        rows["name"].extend([frame.name] * len(proposals))
+        rows["boxes"].append(proposals.boxes_xyxy_px)
+        rows["score"].append(proposals.scores)
+        if seq.has_annotations:
+            rows["gt"].append(gt_instances(proposals.boxes_xyxy_px, frame.boxes))
+            h, c = covered(proposals.boxes_xyxy_px, frame.boxes)
+            hit, counted = hit + h, counted + c
+        else:
+            rows["gt"].append(np.full(len(proposals), NO_ANNOTATIONS))
+        if progress:
+            progress("propose", i + 1, len(seq))
+    table = ProposalTable(
+        frame=np.concatenate(rows["frame"]).astype(np.int64),
+        name=np.array(rows["name"], dtype=object),
+        boxes_xyxy_px=np.concatenate(rows["boxes"]).reshape(-1, 4),
+        score=np.concatenate(rows["score"]),
+        gt_instance=np.concatenate(rows["gt"]).astype(np.int64),
+        frames=len(seq),
+    )
+    table.write(run / PROPOSALS)
+    counts = np.bincount(table.frame, minlength=len(seq))
+    metrics = {
+        "source": source.name,
+        "proposals": len(table),
+        "per_frame_mean": float(counts.mean()) if len(seq) else 0.0,
+        "per_frame_max": int(counts.max()) if len(seq) else 0,
+        "recall_iou50": hit / counted if counted else None,
+        "gt_boxes": counted,
+        "fps": len(seq) / seconds if seconds else None,
+    }
+    merge_metrics(run, proposals=metrics)
+    return metrics
+
+
+# ---- associate ----
+
+
+def run_poses(run: Path, seq: Sequence, which: str) -> tuple[str, list[np.ndarray | None]]:
+    """(source name, poses per frame): ``run`` = the run's trajectory.tum (else the sequence's
+    own), ``gt`` = the sequence's own poses."""
+    trajectory = Path(run) / "trajectory.tum"
+    if which == "run" and trajectory.is_file():
+        times, poses = read_tum_trajectory(trajectory)
+        by_time = {round(float(t), 6): p for t, p in zip(times, poses)}
+        mode = _mapping_mode(run)
+        return mode, [by_time.get(round(float(t), 6)) for t in seq.timestamps]
+    if not seq.has_poses:
+        raise InputError(seq.path, "no poses: run `ssod map` on this run folder first")
+    return "gt", [seq.pose(i) for i in range(len(seq))]
+
+
+def _mapping_mode(run: Path) -> str:
+    try:
+        return json.loads((Path(run) / "metrics.json").read_text())["mapping"]["mode"]
+    except (OSError, json.JSONDecodeError, KeyError, TypeError):
+        return "run"
+
+
+def depth_views(seq: Sequence, poses, width: int, progress: Progress | None = None):
+    views = []
+    for i in range(len(seq)):
+        frame = seq.frame(i)
+        views.append(DepthView.of(frame.depth_m, frame.intrinsics, poses[i], width))
+        if progress:
+            progress("depth", i + 1, len(seq))
+    return views
+
+
+def candidate_pairs(views, cfg: PerceptionConfig) -> np.ndarray:
+    a = cfg.association
+    return covisible_pairs(
+        views,
+        max_distance_m=a.pair_max_distance_m,
+        max_angle_deg=a.pair_max_angle_deg,
+        min_overlap=a.pair_min_overlap,
+        max_partners=a.max_partners,
+    )
+
+
+@dataclass
+class AssociationOutcome:
+    pairs: object
+    frame_pairs: np.ndarray
+    scores: dict | None
+    seconds: float
+
+
+def associate_views(
+    views, table: ProposalTable, cfg: PerceptionConfig, rule: AssociationRule, progress=None
+) -> AssociationOutcome:
+    frame_pairs = candidate_pairs(views, cfg)
+    boxes = [table.boxes_of(f) for f in range(table.frames)]
+    started = time.perf_counter()
+    pairs = associate(views, boxes, table.first_id, frame_pairs, rule, progress)
+    seconds = time.perf_counter() - started
+    annotated = len(table) and (table.gt_instance != NO_ANNOTATIONS).any()
+    scores = association_scores(pairs, frame_pairs, table) if annotated else None
+    return AssociationOutcome(pairs, frame_pairs, scores, seconds)
+
+
+def associate_run(run: Path, config: SsodConfig, progress: Progress | None = None) -> dict:
+    """Positive pairs from the run's poses into ``pairs.csv``; scores per pose source."""
+    run = Path(run)
+    seq = run_sequence(run, config)
+    write_config(run, config)
+    cfg = config.perception
+    table = ProposalTable.read(run / PROPOSALS, len(seq))
+    rule = association_rule(cfg)
+    source, poses = run_poses(run, seq, "run")
+    views = depth_views(seq, poses, cfg.association.depth_width, progress)
+    tick = (lambda i, n: progress("associate", i, n)) if progress else None
+    outcome = associate_views(views, table, cfg, rule, tick)
+    write_frame_pairs(run / FRAME_PAIRS, outcome.frame_pairs)
+    write_pairs(run / PAIRS, outcome.pairs)
+    by_source = {source: _association_figures(outcome, rule)}
+    if cfg.association.evaluate_gt_poses and source != "gt" and seq.has_poses:
+        gt_views = [
+            DepthView(v.depth_m, v.intrinsics, v.scale, seq.pose(i)) for i, v in enumerate(views)
+        ]
+        by_source["gt"] = _association_figures(associate_views(gt_views, table, cfg, rule), rule)
+    metrics = {**by_source[source], "pose_source": source, "per_pose_source": by_source}
+    merge_metrics(run, association=metrics)
+    return metrics
+
+
+def _association_figures(outcome: AssociationOutcome, rule: AssociationRule) -> dict:
+    figures = {"rule": rule.name, "pairs": len(outcome.pairs)}
+    figures.update(outcome.scores or {})
+    figures["pairs"] = len(outcome.pairs)
+    rate = len(outcome.frame_pairs) / outcome.seconds if outcome.seconds else None
+    figures["frame_pairs_per_s"] = rate
+    return figures
+
+
+# ---- crops and inputs ----
+
+
+def crops_of(seq: Sequence, table: ProposalTable, cfg: EmbeddingConfig, ids=None) -> CropBank:
+    """The crop bank of a run's proposals (of ``ids`` only, the rest left blank)."""
+    wanted = None if ids is None else set(int(i) for i in ids)
+
+    def frames():
+        for f in range(table.frames):
+            own = table.ids_of(f)
+            if wanted is not None:
+                own = np.array([i for i in own if i in wanted], np.int64)
+            if len(own):
+                yield seq.frame(f), own, table.boxes_xyxy_px[own]
+
+    return crop_bank(
+        frames(),
+        len(table),
+        size=cfg.crop_px,
+        jitter=cfg.crop_jitter_px,
+        context=cfg.crop_context,
+        use_depth=cfg.use_depth,
+    )
+
+
+class FrameImages:
+    """Whole images and boxes of proposals, for image embedders (a few frames kept)."""
+
+    def __init__(self, seq: Sequence, table: ProposalTable, keep: int = 64) -> None:
+        self.seq, self.table, self.keep = seq, table, keep
+        self._cache: dict[int, object] = {}
+
+    def __call__(self, ids: np.ndarray, rng=None) -> BoxBatch:
+        import torch
+
+        ids = np.sort(np.asarray(ids))
+        frames = self.table.frame[ids]
+        images, boxes = [], []
+        for f in np.unique(frames):
+            images.append(self._image(int(f)))
+            boxes.append(torch.from_numpy(self.table.boxes_xyxy_px[ids[frames == f]]))
+        return BoxBatch(images=tuple(images), boxes=tuple(boxes))
+
+    def _image(self, f: int):
+        import torch
+
+        if f not in self._cache:
+            if len(self._cache) >= self.keep:
+                self._cache.pop(next(iter(self._cache)))
+            rgb = self.seq.frame(f).rgb.copy()
+            self._cache[f] = torch.from_numpy(rgb).permute(2, 0, 1).float() / 255.0
+        return self._cache[f]
+
+
+def model_inputs(
+    model: Embedder, seq: Sequence, table: ProposalTable, cfg: EmbeddingConfig, ids=None
+):
+    if model.input_kind == "images":
+        return FrameImages(seq, table)
+    bank = crops_of(seq, table, cfg, ids)
+    return lambda chosen, rng: BoxBatch(crops=bank.batch(chosen, rng))
+
+
+# ---- train ----
+
+
+def train(
+    run: Path, config: SsodConfig, resume: bool = False, progress: Progress | None = None
+) -> dict:
+    """Train the embedder on the run's associated pairs: ``embedder.pt`` and its curve."""
+    import torch
+
+    run = Path(run)
+    seq = run_sequence(run, config)
+    write_config(run, config)
+    cfg = config.perception.embedding
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
+    table = ProposalTable.read(run / PROPOSALS, len(seq))
+    pairs = read_pairs(run / PAIRS, len(table))
+    frame_pairs = read_frame_pairs(run / FRAME_PAIRS)
+    try:
+        sampler = TripletSampler(
+            table, pairs, frame_pairs, cfg.frames_per_step, cfg.min_crops, cfg.max_triplets
+        )
+    except ValueError as err:
+        raise InputError(run / PAIRS, str(err)) from None
+    torch.manual_seed(cfg.seed)  # embed's untrained baseline starts from the same weights
+    model = embedder(cfg)
+    device = device_of(cfg.device)
+    used = np.unique(np.concatenate([pairs.a, pairs.b, *_frames_ids(table, pairs)]))
+    inputs = model_inputs(model, seq, table, cfg, used)
+    trainer = Trainer(model, sampler, inputs, training_settings(cfg), device)
+    checkpoint = run / CHECKPOINT
+    if resume and checkpoint.is_file():
+        trainer.load_state(torch.load(checkpoint, map_location=device, weights_only=False))
+    started, first_step = time.perf_counter(), trainer.step_count
+    while trainer.step_count < cfg.steps:
+        loss = trainer.step()
+        if trainer.step_count % cfg.checkpoint_every == 0 or trainer.step_count == cfg.steps:
+            save_torch(trainer.state(), checkpoint)
+        if progress:
+            progress("train", trainer.step_count, cfg.steps, note=f"loss {loss:.3f}")
+    seconds = time.perf_counter() - started
+    save_torch(
+        {"kind": model.kind, "config": model.config(), "state": model.state_dict(),
+         "embedding": cfg.model_dump(mode="json"), "steps": trainer.step_count},
+        run / EMBEDDER,
+    )  # fmt: skip
+    plot_curve(trainer.losses, run / "training_curve.png")
+    done = trainer.step_count - first_step
+    metrics = {
+        "kind": model.kind,
+        "device": str(device),
+        "steps": trainer.step_count,
+        "negatives": cfg.negatives,
+        "loss_first_100": float(np.mean(trainer.losses[:100])) if trainer.losses else None,
+        "loss_last_100": float(np.mean(trainer.losses[-100:])) if trainer.losses else None,
+        "steps_per_s": done / seconds if seconds and done else None,
+        "train_seconds": seconds,
+        "locations": len(sampler.locations),
+    }
+    previous = read_metrics(run).get("embedding", {})
+    merge_metrics(run, embedding={**previous, **metrics})
+    return metrics
+
+
+def _frames_ids(table: ProposalTable, pairs) -> list[np.ndarray]:
+    """Ids of every proposal in a frame with a pair: the negatives come from them."""
+    frames = np.unique(np.concatenate([pairs.frame_a, pairs.frame_b]))
+    return [table.ids_of(int(f)) for f in frames]
+
+
+def save_torch(obj, path: Path) -> None:
+    """``torch.save`` that never leaves a half-written file."""
+    import torch
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    temporary = path.with_name(f".{path.name}.tmp")
+    torch.save(obj, temporary)
+    os.replace(temporary, path)
+
+
+def plot_curve(losses: list[float], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 3.5), dpi=100)
+    steps = np.arange(1, len(losses) + 1)
+    ax.plot(steps, losses, color="0.8", lw=0.8, label="step")
+    window = max(1, min(100, len(losses) // 10))
+    if len(losses) >= window:
+        smooth = np.convolve(losses, np.ones(window) / window, mode="valid")
+        ax.plot(steps[window - 1 :], smooth, color="C0", label=f"mean of {window}")
+    ax.set_xlabel("step")
+    ax.set_ylabel("triplet loss")
+    ax.legend()
+    fig.tight_layout()
+    temporary = path.with_name(f".{path.stem}.tmp.png")
+    fig.savefig(temporary)
+    plt.close(fig)
+    os.replace(temporary, path)
+
+
+# ---- embed ----
+
+
+def load_embedder(path: Path) -> tuple[Embedder, dict]:
+    import torch
+
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(path, "no embedder here: run `ssod train` first")
+    try:
+        saved = torch.load(path, map_location="cpu", weights_only=False)
+        model = rebuilt(saved["kind"], saved["config"])
+        model.load_state_dict(saved["state"])
+    except (KeyError, RuntimeError, TypeError, ValueError, OSError) as err:
+        first = next(iter(str(err).splitlines()), type(err).__name__)
+        raise InputError(path, f"not an embedder.pt written by ssod train ({first})") from None
+    return model, saved
+
+
+def embed(
+    run: Path,
+    config: SsodConfig,
+    model_path: Path | None = None,
+    gallery: Path | None = None,
+    progress: Progress | None = None,
+) -> dict:
+    """Embed every proposal of the run into ``embeddings.npy``; with a ``gallery`` run (scan 1),
+    retrieval R@1 of this run's instance proposals against it, trained and untrained."""
+    import torch
+
+    run = Path(run)
+    seq = run_sequence(run, config)
+    table = ProposalTable.read(run / PROPOSALS, len(seq))
+    model, saved = load_embedder(model_path or run / EMBEDDER)
+    cfg = EmbeddingConfig.model_validate(saved.get("embedding", {}))
+    device = device_of(config.perception.embedding.device)
+    if progress:
+        progress("embed", 0, 1)
+    vectors = _embed_table(model, seq, table, cfg, device)
+    imageio.atomic_write_bytes(run / EMBEDDINGS, _npy(vectors))
+    if progress:
+        progress("embed", 1, 1)
+    metrics = {"embedded": len(table), "model": str(Path(model_path or run / EMBEDDER))}
+    if gallery is not None:
+        gallery_seq = run_sequence(gallery, config)
+        gallery_table = ProposalTable.read(Path(gallery) / PROPOSALS, len(gallery_seq))
+        gallery_vectors = _embed_table(model, gallery_seq, gallery_table, cfg, device)
+        metrics["retrieval_r1"] = retrieval_r1(
+            vectors, table.gt_instance, gallery_vectors, gallery_table.gt_instance
+        )
+        torch.manual_seed(cfg.seed)  # the same initialisation training started from
+        untrained = embedder(cfg)
+        metrics["retrieval_r1_untrained"] = retrieval_r1(
+            _embed_table(untrained, seq, table, cfg, device),
+            table.gt_instance,
+            _embed_table(untrained, gallery_seq, gallery_table, cfg, device),
+            gallery_table.gt_instance,
+        )
+        metrics["gallery"] = str(gallery)
+        metrics["queries"] = int((table.gt_instance > 0).sum())
+    previous = read_metrics(run).get("embedding", {})
+    merge_metrics(run, embedding={**previous, **metrics})
+    return metrics
+
+
+def _embed_table(model: Embedder, seq: Sequence, table: ProposalTable, cfg, device) -> np.ndarray:
+    if len(table) == 0:
+        return np.zeros((0, model.dim), np.float32)
+    inputs = model_inputs(model, seq, table, cfg)
+    groups = (
+        [table.ids_of(f) for f in range(table.frames)] if model.input_kind == "images" else None
+    )
+    return embed_all(model, inputs, len(table), device, groups=groups)
+
+
+def _npy(array: np.ndarray) -> bytes:
+    import io
+
+    buffer = io.BytesIO()
+    np.save(buffer, array)
+    return buffer.getvalue()
+
+
+def read_embeddings(run: Path, count: int) -> np.ndarray:
+    path = Path(run) / EMBEDDINGS
+    if not path.is_file():
+        raise InputError(path, "missing: run `ssod embed` first")
+    try:
+        vectors = np.load(path)
+    except (ValueError, OSError):
+        raise InputError(path, "not a .npy array") from None
+    if vectors.ndim != 2 or len(vectors) != count:
+        raise InputError(path, f"expected {count} rows, one per proposal, got {vectors.shape}")
+    return vectors

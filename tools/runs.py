@@ -1,0 +1,79 @@
+"""The run folder: what names its sequence, the resolved config, and the merged metrics."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import yaml
+
+from mapping import imageio
+from mapping.errors import InputError
+from mapping.sequence import Sequence
+from tools.config import SsodConfig
+from tools.seqinfo import open_configured
+
+RUN_JSON = "run.json"
+METRICS = "metrics.json"
+
+
+def start_run(out: Path, sequence: Path) -> None:
+    """Create the run folder ``out`` and name the sequence it is about in ``run.json``."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    record = {"sequence": str(Path(sequence).resolve())}
+    imageio.atomic_write_text(out / RUN_JSON, json.dumps(record, indent=2))
+
+
+def run_sequence(run: Path, config: SsodConfig) -> Sequence:
+    """The sequence ``run.json`` names, read with the config's reader options."""
+    path = Path(run) / RUN_JSON
+    if not path.is_file():
+        raise InputError(
+            run, "not a run folder (no run.json): run `ssod map` first or pass --sequence"
+        )
+    try:
+        sequence = Path(json.loads(path.read_text())["sequence"])
+    except (json.JSONDecodeError, KeyError, TypeError):
+        raise InputError(path, "not a run.json written by ssod") from None
+    return open_configured(sequence, config.reader)
+
+
+def write_config(run: Path, config: SsodConfig) -> None:
+    """The resolved config of the stage that ran last, beside its results."""
+    text = yaml.safe_dump(config.model_dump(mode="json"))
+    imageio.atomic_write_text(Path(run) / "config.yaml", text)
+
+
+def read_metrics(run: Path) -> dict:
+    """The run's ``metrics.json`` ({} where there is none yet)."""
+    path = Path(run) / METRICS
+    if not path.is_file():
+        return {}
+    try:
+        metrics = json.loads(path.read_text())
+    except json.JSONDecodeError:
+        raise InputError(path, "not valid JSON") from None
+    if not isinstance(metrics, dict):
+        raise InputError(path, "not a JSON object")
+    return metrics
+
+
+def merge_metrics(run: Path, **sections: dict) -> dict:
+    """``metrics.json`` with ``sections`` replaced, written back atomically."""
+    metrics = read_metrics(run)
+    metrics.update(finite(sections))
+    imageio.atomic_write_text(Path(run) / METRICS, json.dumps(metrics, indent=2))
+    return metrics
+
+
+def finite(value):
+    """``value`` with NaN and infinities as None: JSON has no NaN."""
+    if isinstance(value, dict):
+        return {k: finite(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [finite(v) for v in value]
+    if isinstance(value, float) and not np.isfinite(value):
+        return None
+    return value
