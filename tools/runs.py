@@ -19,11 +19,25 @@ METRICS = "metrics.json"
 
 
 def start_run(out: Path, sequence: Path) -> None:
-    """Create the run folder ``out`` and name the sequence it is about in ``run.json``."""
+    """Create the run folder ``out`` and name the sequence it is about in ``run.json``; a run
+    folder of another sequence is refused (its results would be mixed with the new ones)."""
     out = Path(out)
+    resolved = str(Path(sequence).resolve())
+    existing = _named_sequence(out / RUN_JSON)
+    if existing is not None and existing != resolved:
+        raise InputError(out, f"already a run folder of {existing}: choose another folder")
     out.mkdir(parents=True, exist_ok=True)
-    record = {"sequence": str(Path(sequence).resolve())}
+    record = {"sequence": resolved}
     imageio.atomic_write_text(out / RUN_JSON, json.dumps(record, indent=2))
+
+
+def _named_sequence(path: Path) -> str | None:
+    if not path.is_file():
+        return None
+    try:
+        return str(json.loads(path.read_text())["sequence"])
+    except (json.JSONDecodeError, KeyError, TypeError):
+        raise InputError(path, "not a run.json written by ssod") from None
 
 
 def run_sequence(run: Path, config: SsodConfig) -> Sequence:
@@ -33,11 +47,7 @@ def run_sequence(run: Path, config: SsodConfig) -> Sequence:
         raise InputError(
             run, "not a run folder (no run.json): run `ssod map` first or pass --sequence"
         )
-    try:
-        sequence = Path(json.loads(path.read_text())["sequence"])
-    except (json.JSONDecodeError, KeyError, TypeError):
-        raise InputError(path, "not a run.json written by ssod") from None
-    return open_configured(sequence, config.reader)
+    return open_configured(Path(_named_sequence(path)), config.reader)
 
 
 def write_config(run: Path, config: SsodConfig) -> None:

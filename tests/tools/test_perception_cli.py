@@ -159,3 +159,12 @@ def test_a_corrupt_pairs_file_is_one_line(ssod, scans, tmp_path):
     (run_dir / "pairs.csv").write_text("a,b,frame_a,frame_b,iou\n1,2,x\n")
     code, _, err = ssod("train", run_dir)
     assert code == 2 and "pairs.csv:2:" in err and len(err.strip().splitlines()) == 1
+
+
+def test_a_run_folder_of_another_sequence_is_refused(ssod, perception_world, tmp_path):
+    code, _, _ = ssod("propose", tmp_path / "r", "--sequence", perception_world / "grid_1")
+    assert code == 0
+    before = (tmp_path / "r" / "proposals.csv").read_text()
+    code, _, err = ssod("propose", tmp_path / "r", "--sequence", perception_world / "grid_2")
+    assert code == 2 and "already a run folder of" in err and "grid_1" in err
+    assert (tmp_path / "r" / "proposals.csv").read_text() == before
