@@ -376,13 +376,20 @@ def train(
     inputs = model_inputs(model, seq, table, cfg, used)
     trainer = Trainer(model, sampler, inputs, training_settings(cfg), device)
     checkpoint = run / CHECKPOINT
+    settings = _resumable_settings(cfg)
     if resume and checkpoint.is_file():
-        trainer.load_state(torch.load(checkpoint, map_location=device, weights_only=False))
+        state = torch.load(checkpoint, map_location=device, weights_only=False)
+        if state.get("settings") != settings:
+            raise InputError(
+                checkpoint,
+                "made with other embedding settings (only steps may change on --resume)",
+            )
+        trainer.load_state(state)
     started, first_step = time.perf_counter(), trainer.step_count
     while trainer.step_count < cfg.steps:
         loss = trainer.step()
         if trainer.step_count % cfg.checkpoint_every == 0 or trainer.step_count == cfg.steps:
-            save_torch(trainer.state(), checkpoint)
+            save_torch({**trainer.state(), "settings": settings}, checkpoint)
         if progress:
             progress("train", trainer.step_count, cfg.steps, note=f"loss {loss:.3f}")
     seconds = time.perf_counter() - started
@@ -407,6 +414,11 @@ def train(
     previous = read_metrics(run).get("embedding", {})
     merge_metrics(run, embedding={**previous, **metrics})
     return metrics
+
+
+def _resumable_settings(cfg: EmbeddingConfig) -> dict:
+    """The embedding settings a checkpoint must share with a run resuming from it."""
+    return {k: v for k, v in cfg.model_dump(mode="json").items() if k not in ("steps", "device")}
 
 
 def _frames_ids(table: ProposalTable, pairs) -> list[np.ndarray]:

@@ -98,6 +98,10 @@ def test_training_resumes_from_its_checkpoint(ssod, scans, quick_config, tmp_pat
 
     state = torch.load(run_dir / "checkpoints" / "last.pt", weights_only=False)
     assert state["step"] == 9 and len(state["losses"]) == 9
+    other = tmp_path / "other.yaml"
+    other.write_text(more.read_text().replace("width: 8", "width: 12"))
+    code, _, err = ssod("-c", other, "train", run_dir, "--resume")
+    assert code == 2 and "other embedding settings" in err
 
 
 def short_tum_copy(scene, out, frames: int):
