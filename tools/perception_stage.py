@@ -25,7 +25,13 @@ from mapping import imageio
 from mapping.errors import InputError
 from mapping.sequence import Sequence
 from mapping.trajectory import read_tum_trajectory
-from perception.association import AssociationRule, DepthView, associate, covisible_pairs
+from perception.association import (
+    AssociationRule,
+    DepthView,
+    Pairs,
+    associate,
+    covisible_pairs,
+)
 from perception.crops import CropBank, crop_bank
 from perception.embedder import BoxBatch, CnnEmbedder, Embedder, FrcnnEmbedder, rebuilt
 from perception.evaluation import association_scores, covered, gt_instances, retrieval_r1
@@ -229,7 +235,10 @@ def candidate_pairs(views, cfg: PerceptionConfig) -> np.ndarray:
 
 @dataclass
 class AssociationOutcome:
-    pairs: object
+    """The pairs of one association run, its candidate frame pairs (P,2), its scores against
+    the annotations (None without any) and the seconds the matching took."""
+
+    pairs: Pairs
     frame_pairs: np.ndarray
     scores: dict | None
     seconds: float
@@ -274,9 +283,7 @@ def associate_run(run: Path, config: SsodConfig, progress: Progress | None = Non
 
 
 def _association_figures(outcome: AssociationOutcome, rule: AssociationRule) -> dict:
-    figures = {"rule": rule.name, "pairs": len(outcome.pairs)}
-    figures.update(outcome.scores or {})
-    figures["pairs"] = len(outcome.pairs)
+    figures = {"rule": rule.name, **(outcome.scores or {}), "pairs": len(outcome.pairs)}
     rate = len(outcome.frame_pairs) / outcome.seconds if outcome.seconds else None
     figures["frame_pairs_per_s"] = rate
     return figures
