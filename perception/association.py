@@ -24,7 +24,7 @@ import numpy as np
 
 from mapping.camera import downscaled_depth
 from mapping.frame import Intrinsics
-from mapping.geometry import box_iou, inverse
+from mapping.geometry import backproject, box_iou, inverse, project, transform_points
 
 PAPER_MIN_IOU = 0.1
 
@@ -81,13 +81,9 @@ class BoxPoints:
     """
 
     def __init__(self, view: DepthView, boxes_xyxy_px: np.ndarray, foreground_m: float | None):
-        depth = view.depth_m
-        K = view.intrinsics.K
-        v, u = np.nonzero(depth > 0)
-        z = depth[v, u].astype(np.float64)
-        self.points = np.stack(
-            [(u - K[0, 2]) / K[0, 0] * z, (v - K[1, 2]) / K[1, 1] * z, z], axis=1
-        )
+        v, u = np.nonzero(view.depth_m > 0)
+        self.points = backproject(view.depth_m, view.intrinsics.K)[v, u]
+        z = self.points[:, 2]
         # Where each downscaled pixel's centre falls in full-size pixel coordinates.
         u_full = (u + 0.5) * view.scale - 0.5
         v_full = (v + 0.5) * view.scale - 0.5
@@ -132,8 +128,7 @@ def projected_boxes(
     exists = np.zeros(n, dtype=bool)
     if n == 0 or len(points.index) == 0:
         return boxes, exists, np.full(n, np.nan)
-    T_l_k = inverse(view_l.T_world_cam) @ T_k
-    cam = points.points @ T_l_k[:3, :3].T + T_l_k[:3, 3]
+    cam = transform_points(inverse(view_l.T_world_cam) @ T_k, points.points)
     K = view_l.intrinsics.K
     z = cam[:, 2]
     ahead = z > 1e-6
@@ -333,21 +328,15 @@ def _sample_points(view: DepthView, count: int, rng: np.random.Generator) -> np.
     if len(u) > count:
         pick = rng.choice(len(u), count, replace=False)
         v, u = v[pick], u[pick]
-    K = view.intrinsics.K
-    z = view.depth_m[v, u].astype(np.float64)
-    return np.stack([(u - K[0, 2]) / K[0, 0] * z, (v - K[1, 2]) / K[1, 1] * z, z], axis=1)
+    return backproject(view.depth_m, view.intrinsics.K)[v, u]
 
 
 def _landing_share(points_cam: np.ndarray, view_a: DepthView, view_b: DepthView) -> float:
     if len(points_cam) == 0:
         return 0.0
-    T = inverse(view_b.T_world_cam) @ view_a.T_world_cam
-    cam = points_cam @ T[:3, :3].T + T[:3, 3]
-    z = cam[:, 2]
-    K = view_b.intrinsics.K
-    with np.errstate(divide="ignore", invalid="ignore"):
-        u = cam[:, 0] / z * K[0, 0] + K[0, 2]
-        v = cam[:, 1] / z * K[1, 1] + K[1, 2]
+    points_world = transform_points(view_a.T_world_cam, points_cam)
+    uv, z = project(view_b.intrinsics.K, view_b.T_world_cam, points_world)
+    u, v = uv[:, 0], uv[:, 1]
     h, w = view_b.depth_m.shape
     inside = (z > 0.1) & (u >= -0.5) & (u < w - 0.5) & (v >= -0.5) & (v < h - 0.5)
     return float(inside.mean())

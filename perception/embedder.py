@@ -10,6 +10,7 @@ Both take a ``BoxBatch``; ``input_kind`` says whether it must hold crops or imag
 
 from __future__ import annotations
 
+from abc import ABCMeta, abstractmethod
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -31,7 +32,7 @@ class BoxBatch:
     boxes: tuple[torch.Tensor, ...] = field(default_factory=tuple)
 
 
-class Embedder(nn.Module):
+class Embedder(nn.Module, metaclass=ABCMeta):
     """The interface: ``forward(batch) -> (N, dim)`` unit-length embeddings."""
 
     kind: str = ""
@@ -41,9 +42,12 @@ class Embedder(nn.Module):
         super().__init__()
         self.dim = dim
 
+    @abstractmethod
+    def forward(self, batch: BoxBatch) -> torch.Tensor: ...
+
+    @abstractmethod
     def config(self) -> dict:
         """The constructor's keyword arguments, saved in ``embedder.pt`` to rebuild it."""
-        raise NotImplementedError
 
 
 def _block(c_in: int, c_out: int, stride: int) -> nn.Sequential:

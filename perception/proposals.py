@@ -93,10 +93,3 @@ class GtProposals:
         boxes = np.array([b.box_xyxy_px for b in frame.boxes if not b.ignored], np.float32)
         h, w = frame.depth_m.shape
         return finished(boxes, np.ones(len(boxes), np.float32), w, h, None, self.max_count)
-
-
-def covering(boxes_a: np.ndarray, boxes_b: np.ndarray, iou: float) -> np.ndarray:
-    """For each box of ``a``, whether some box of ``b`` overlaps it at IoU >= ``iou``."""
-    if len(boxes_a) == 0 or len(boxes_b) == 0:
-        return np.zeros(len(boxes_a), dtype=bool)
-    return (box_iou(boxes_a, boxes_b) >= iou).any(axis=1)

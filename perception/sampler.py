@@ -13,6 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from mapping.geometry import box_iou
 from perception.association import Pairs
 from perception.table import ProposalTable
 
@@ -113,12 +114,7 @@ class TripletSampler:
 
     def _apart_matrix(self, frame: int) -> np.ndarray:
         if frame not in self._apart:
-            boxes = self.table.boxes_of(frame).astype(np.float64)
-            overlap_w = np.minimum(boxes[:, None, 2], boxes[None, :, 2]) - np.maximum(
-                boxes[:, None, 0], boxes[None, :, 0]
-            )
-            overlap_h = np.minimum(boxes[:, None, 3], boxes[None, :, 3]) - np.maximum(
-                boxes[:, None, 1], boxes[None, :, 1]
-            )
-            self._apart[frame] = (overlap_w <= 0) | (overlap_h <= 0)
+            boxes = self.table.boxes_of(frame)
+            # Boxes of positive area that share no area have IoU 0: different objects.
+            self._apart[frame] = box_iou(boxes, boxes) == 0
         return self._apart[frame]

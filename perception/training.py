@@ -65,7 +65,6 @@ class Trainer:
             else None
         )
         self.rng = np.random.default_rng(settings.seed)
-        self.generator_seed = settings.seed
         torch.manual_seed(settings.seed)
         self.step_count = 0
         self.losses: list[float] = []

@@ -147,13 +147,7 @@ def _synth_overrides(
 def _generate_and_show(out: Path, config: SsodConfig) -> None:
     from tools.synth.world import generate_world
 
-    bar, tick = _progress_ticker()
-
-    try:
-        summary = generate_world(out, config.synth, progress=tick)
-    finally:
-        _stop(bar)
-    _show_world(summary)
+    _show_world(_run_stage(generate_world, out, config.synth))
 
 
 def _progress_ticker():
@@ -249,12 +243,7 @@ def map_command(
     config = with_overrides(_config(), "reader", format=format, resize_width=resize_width)
     config = with_overrides(config, "mapping", poses=poses)
     seq = open_configured(path, config.reader)
-    bar, tick = _progress_ticker()
-
-    try:
-        outcome = run(seq, out, config, progress=tick)
-    finally:
-        _stop(bar)
+    outcome = _run_stage(run, seq, out, config)
     m = outcome.metrics["mapping"]
     lost = outcome.estimate.lost_frames
     if lost:

@@ -12,8 +12,7 @@ files atomically and merges its figures into ``metrics.json``, so any stage reru
 
 from __future__ import annotations
 
-import json
-import os
+import io
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -206,10 +205,7 @@ def run_poses(run: Path, seq: Sequence, which: str) -> tuple[str, list[np.ndarra
 
 
 def _mapping_mode(run: Path) -> str:
-    try:
-        return json.loads((Path(run) / "metrics.json").read_text())["mapping"]["mode"]
-    except (OSError, json.JSONDecodeError, KeyError, TypeError):
-        return "run"
+    return read_metrics(run).get("mapping", {}).get("mode", "run")
 
 
 def depth_views(seq: Sequence, poses, width: int, progress: Progress | None = None):
@@ -393,12 +389,13 @@ def train(
             )
         trainer.load_state(state)
     started, first_step = time.perf_counter(), trainer.step_count
-    while trainer.step_count < cfg.steps:
+    steps = trainer.settings.steps
+    while trainer.step_count < steps:
         loss = trainer.step()
-        if trainer.step_count % cfg.checkpoint_every == 0 or trainer.step_count == cfg.steps:
+        if trainer.step_count % cfg.checkpoint_every == 0 or trainer.step_count == steps:
             save_torch({**trainer.state(), "settings": settings}, checkpoint)
         if progress:
-            progress("train", trainer.step_count, cfg.steps, note=f"loss {loss:.3f}")
+            progress("train", trainer.step_count, steps, note=f"loss {loss:.3f}")
     seconds = time.perf_counter() - started
     save_torch(
         {"kind": model.kind, "config": model.config(), "state": model.state_dict(),
@@ -438,10 +435,9 @@ def save_torch(obj, path: Path) -> None:
     """``torch.save`` that never leaves a half-written file."""
     import torch
 
-    path.parent.mkdir(parents=True, exist_ok=True)
-    temporary = path.with_name(f".{path.name}.tmp")
-    torch.save(obj, temporary)
-    os.replace(temporary, path)
+    buffer = io.BytesIO()
+    torch.save(obj, buffer)
+    imageio.atomic_write_bytes(path, buffer.getvalue())
 
 
 def plot_curve(losses: list[float], path: Path) -> None:
@@ -461,10 +457,10 @@ def plot_curve(losses: list[float], path: Path) -> None:
     ax.set_ylabel("triplet loss")
     ax.legend()
     fig.tight_layout()
-    temporary = path.with_name(f".{path.stem}.tmp.png")
-    fig.savefig(temporary)
+    buffer = io.BytesIO()
+    fig.savefig(buffer, format="png")
     plt.close(fig)
-    os.replace(temporary, path)
+    imageio.atomic_write_bytes(path, buffer.getvalue())
 
 
 # ---- embed ----
@@ -543,21 +539,6 @@ def _embed_table(model: Embedder, seq: Sequence, table: ProposalTable, cfg, devi
 
 
 def _npy(array: np.ndarray) -> bytes:
-    import io
-
     buffer = io.BytesIO()
     np.save(buffer, array)
     return buffer.getvalue()
-
-
-def read_embeddings(run: Path, count: int) -> np.ndarray:
-    path = Path(run) / EMBEDDINGS
-    if not path.is_file():
-        raise InputError(path, "missing: run `ssod embed` first")
-    try:
-        vectors = np.load(path)
-    except (ValueError, OSError):
-        raise InputError(path, "not a .npy array") from None
-    if vectors.ndim != 2 or len(vectors) != count:
-        raise InputError(path, f"expected {count} rows, one per proposal, got {vectors.shape}")
-    return vectors
