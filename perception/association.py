@@ -62,6 +62,10 @@ class Pairs:
     def __len__(self) -> int:
         return len(self.a)
 
+    def subset(self, keep: np.ndarray) -> Pairs:
+        """The pairs selected by ``keep`` (a bool mask or indices)."""
+        return Pairs(*(getattr(self, f)[keep] for f in _PAIR_FIELDS))
+
     @staticmethod
     def concatenate(parts: Sequence[Pairs]) -> Pairs:
         if not parts:
@@ -394,5 +398,4 @@ def _unique(pairs: Pairs) -> Pairs:
     a, b = pairs.a[order], pairs.b[order]
     first = np.ones(len(order), dtype=bool)
     first[1:] = (a[1:] != a[:-1]) | (b[1:] != b[:-1])
-    keep = order[first]
-    return Pairs(*(getattr(pairs, f)[keep] for f in _PAIR_FIELDS))
+    return pairs.subset(order[first])

@@ -24,12 +24,14 @@ DEPTH_RANGE_M = 0.5  # relative depth is divided by this
 @dataclass(frozen=True, eq=False)
 class CropBank:
     """``rgb`` (N, S+2j, S+2j, 3) uint8 and, with depth, ``depth`` (N, S+2j, S+2j) float16, one
-    row per proposal id; ``size`` S, ``jitter`` j."""
+    row per proposal id; ``size`` S, ``jitter`` j; ``colour_jitter`` c: training crops' contrast
+    gain within 1 ± c and brightness within ± 0.4 c (0: colours kept as seen)."""
 
     rgb: np.ndarray
     depth: np.ndarray | None
     size: int
     jitter: int
+    colour_jitter: float = 0.0
 
     @property
     def channels(self) -> int:
@@ -37,7 +39,8 @@ class CropBank:
 
     def batch(self, ids: np.ndarray, rng: np.random.Generator | None = None) -> torch.Tensor:
         """(n, C, S, S) float32 crops of ``ids``: centred, or augmented when ``rng`` is given
-        (random shift within the jitter, horizontal flip, brightness and contrast)."""
+        (random shift within the jitter, horizontal flip, and brightness and contrast where
+        ``colour_jitter`` is on)."""
         s, j = self.size, self.jitter
         n = len(ids)
         if rng is None:
@@ -53,10 +56,12 @@ class CropBank:
             depth = torch.from_numpy(self.depth[pick].astype(np.float32))[:, None]
             parts.append(depth / DEPTH_RANGE_M)
         if rng is not None:
-            gain = torch.from_numpy(rng.uniform(0.75, 1.25, (n, 1, 1, 1))).float()
-            bias = torch.from_numpy(rng.uniform(-0.1, 0.1, (n, 1, 1, 1))).float()
-            mean = rgb.mean(dim=(1, 2, 3), keepdim=True)
-            parts[0] = ((rgb - mean) * gain + mean + bias).clamp(0, 1)
+            c = self.colour_jitter
+            if c > 0:
+                gain = torch.from_numpy(rng.uniform(1 - c, 1 + c, (n, 1, 1, 1))).float()
+                bias = torch.from_numpy(rng.uniform(-0.4 * c, 0.4 * c, (n, 1, 1, 1))).float()
+                mean = rgb.mean(dim=(1, 2, 3), keepdim=True)
+                parts[0] = ((rgb - mean) * gain + mean + bias).clamp(0, 1)
             flip = torch.from_numpy(rng.random(n) < 0.5)
             parts = [torch.where(flip[:, None, None, None], p.flip(3), p) for p in parts]
         parts[0] = (parts[0] - MEAN) / STD
@@ -70,6 +75,7 @@ def crop_bank(
     jitter: int = 4,
     context: float = 0.1,
     use_depth: bool = False,
+    colour_jitter: float = 0.0,
 ) -> CropBank:
     """The crops of ``count`` proposals: ``frames`` yields each frame with the ids (n,) and
     boxes (n,4) of its proposals, as ``(frame, ids, boxes)``."""
@@ -84,7 +90,7 @@ def crop_bank(
                 valid = d > 0
                 centre = np.median(d[valid]) if valid.any() else 0.0
                 depth[i] = np.where(valid, np.clip(d - centre, -1.0, 1.0), 0.0)
-    return CropBank(rgb, depth, size, jitter)
+    return CropBank(rgb, depth, size, jitter, colour_jitter)
 
 
 def _crop(image: np.ndarray, box: np.ndarray, side: int, context: float, interpolation: int):

@@ -96,19 +96,39 @@ def _true_units(frame_pairs: np.ndarray, table: ProposalTable) -> set[tuple[int,
 
 
 def retrieval_r1(
-    query: np.ndarray, query_instance: np.ndarray, gallery: np.ndarray, gallery_instance: np.ndarray
+    query: np.ndarray,
+    query_instance: np.ndarray,
+    gallery: np.ndarray,
+    gallery_instance: np.ndarray,
+    answerable_only: bool = True,
 ) -> float | None:
     """Share of queries on an instance whose nearest gallery proposal (Euclidean distance) is on
     the same instance, or None without queries or gallery.
 
     The gallery is every proposal of the other scan, background included (a query nearest to
-    a patch of wall is a miss), except the ignored ones (on boxes under the size filter).
+    a patch of wall is a miss), except the ignored ones (on boxes under the size filter). With
+    ``answerable_only`` a query counts only where its instance has a proposal in the gallery:
+    one whose instance the other scan's proposals never cover cannot be retrieved by any
+    embedding, and would score the proposals rather than the embedding.
     """
     from sklearn.neighbors import NearestNeighbors
 
-    q, g = query_instance > 0, gallery_instance != IGNORED
+    q, g = (
+        retrieval_queries(query_instance, gallery_instance, answerable_only),
+        gallery_instance != IGNORED,
+    )
     if not q.any() or not g.any():
         return None
     index = NearestNeighbors(n_neighbors=1).fit(gallery[g])
     nearest = index.kneighbors(query[q], return_distance=False)[:, 0]
     return float(np.mean(gallery_instance[g][nearest] == query_instance[q]))
+
+
+def retrieval_queries(
+    query_instance: np.ndarray, gallery_instance: np.ndarray, answerable_only: bool = True
+) -> np.ndarray:
+    """(N,) bool: the queries retrieval is scored on (on an instance, answerable if asked)."""
+    q = query_instance > 0
+    if answerable_only:
+        q &= np.isin(query_instance, gallery_instance[gallery_instance > 0])
+    return q

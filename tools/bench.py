@@ -279,8 +279,15 @@ def perception_rows(world: Path, runs: Path, kind: str, config: SsodConfig, prog
         r1, r0 = e["retrieval_r1"], e["retrieval_r1_untrained"]
         row[f"embedding_r1_vs_untrained.{tag}"] = r1 / r0 if r1 is not None and r0 else None
         row[f"embedding_queries.{tag}"] = e.get("queries")
+        row[f"embedding_queries_all.{tag}"] = e.get("queries_all")
+        row[f"embedding_retrieval_r1_all_queries.{tag}"] = e["retrieval_r1_all_queries"]
+        row[f"embedding_retrieval_r1_untrained_all_queries.{tag}"] = e[
+            "retrieval_r1_untrained_all_queries"
+        ]
         row[f"embedding_loss_first_last_100.{tag}"] = [t["loss_first_100"], t["loss_last_100"]]
         row[f"embedding_steps_per_s.{tag}"] = t["steps_per_s"]
+        row[f"embedding_pairs.{tag}"] = t["pairs"]
+        row[f"embedding_pairs_associated.{tag}"] = t["pairs_associated"]
         if t["steps"] == 2000:
             row[f"embedding_train_seconds_2000.{tag}"] = t["train_seconds"]
     return row

@@ -372,6 +372,30 @@ def embed_command(
     _show_figures(f"{escape(str(run))}: embedding", figures)
 
 
+@app.command("discover")
+def discover_command(
+    run: Annotated[Path, typer.Argument(help="A run folder with embeddings.npy.")],
+    bandwidth: Annotated[
+        float | None, typer.Option("--bandwidth", help="Mean-shift bandwidth (default: config).")
+    ] = None,
+) -> None:
+    """Object discovery: mean-shift over the embeddings -> clusters.json, cluster_montage.png
+    (and, with annotations, precision/recall over bandwidths and a t-SNE plot)."""
+    from tools.discovery_stage import discover
+
+    figures = _run_stage(discover, run, _config(), bandwidth=bandwidth)
+    sweep = figures.pop("sweep", [])
+    _show_figures(f"{escape(str(run))}: discovery", figures)
+    if sweep:
+        table = Table("bandwidth", "clusters", "precision", "recall", title="bandwidth sweep")
+        for s in sweep:
+            table.add_row(
+                _figure(s["bandwidth"]), str(s["clusters"]),
+                _figure(s["precision"]), _figure(s["recall"]),
+            )  # fmt: skip
+        console.print(table)
+
+
 @app.command("align")
 def align_command(
     run_a: Annotated[Path, typer.Argument(help="The reference run folder (scan A).")],

@@ -331,6 +331,13 @@ class EmbeddingConfig(Section):
     crop_jitter_px: int = Field(4, ge=0, description="cnn: random shift of training crops (px).")
     crop_context: float = Field(0.1, ge=0, le=1, description="cnn: box widened by this share.")
     use_depth: bool = Field(False, description="cnn: add relative depth as a fourth channel.")
+    colour_jitter: float = Field(
+        0.25,
+        ge=0,
+        le=1,
+        description="cnn: training crops' contrast gain within 1 ± this, brightness ± 0.4×this"
+        " (0: colours kept as seen).",
+    )
     width: int = Field(32, ge=4, description="cnn: channels of the first block.")
     frcnn_weights: Path | None = Field(
         None, description="frcnn: Faster R-CNN .pth file; null = torchvision's cache; 'random'."
@@ -346,6 +353,20 @@ class EmbeddingConfig(Section):
     negatives: Literal["same_frame", "miner"] = Field(
         "same_frame",
         description="same_frame: the paper's; miner: PML semihard miner on association labels.",
+    )
+    objects_only: bool = Field(
+        True,
+        description="Train on the pairs whose two proposals look like objects (small, standing"
+        " out of their surroundings; perception/objectness.py), not on pieces of furniture.",
+    )
+    object_min_score: float = Field(
+        0.4, ge=0, description="objects_only: least proposal score (geometric: box fill share)."
+    )
+    object_max_extent_m: float = Field(
+        0.35, gt=0, description="objects_only: most larger side of the box at its depth (m)."
+    )
+    object_min_standout: float = Field(
+        0.3, ge=0, le=1, description="objects_only: least share of its surroundings behind it."
     )
     frames_per_step: int = Field(24, ge=2, description="Frames of a step: a location + partners.")
     min_crops: int = Field(64, ge=2, description="Least distinct proposals a step.")
@@ -375,12 +396,30 @@ class MappingConfig(Section):
     tsdf: TsdfConfig = Field(default_factory=TsdfConfig)
 
 
+class DiscoveryConfig(Section):
+    """Object discovery by mean-shift over one environment's embeddings (``ssod discover``)."""
+
+    bandwidth: float = Field(0.6, gt=0, le=2, description="Mean-shift bandwidth (flat kernel).")
+    min_members: int = Field(8, ge=1, description="Clusters with fewer proposals are dropped.")
+    sweep: list[float] = Field(
+        default_factory=lambda: [0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 1.0],
+        description="Bandwidths of the precision/recall curve (with annotations).",
+    )
+    chunk: int = Field(2048, ge=1, description="Seeds climbed at once (memory ~ chunk x N).")
+    device: str = Field("auto", description="auto (CUDA when present), cpu or cuda[:N].")
+    montage_clusters: int = Field(40, ge=1, description="Most clusters in the montage image.")
+    montage_crops: int = Field(10, ge=1, description="Crops a cluster's row shows.")
+    tsne_points: int = Field(3000, ge=0, description="Most points in the t-SNE plot (0 = none).")
+    seed: int = Field(0, ge=0, description="Seed of the montage's and the t-SNE's sampling.")
+
+
 class SsodConfig(Section):
     """Everything ssod can be told; ``ssod config`` prints it resolved."""
 
     reader: ReaderConfig = Field(default_factory=ReaderConfig)
     mapping: MappingConfig = Field(default_factory=MappingConfig)
     perception: PerceptionConfig = Field(default_factory=PerceptionConfig)
+    discovery: DiscoveryConfig = Field(default_factory=DiscoveryConfig)
     synth: SynthConfig = Field(default_factory=SynthConfig)
     bench: BenchConfig = Field(default_factory=BenchConfig)
 

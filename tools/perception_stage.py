@@ -5,7 +5,8 @@ files atomically and merges its figures into ``metrics.json``, so any stage reru
 
 - propose: ``proposals.csv``; metrics ``proposals.*``;
 - associate: ``frame_pairs.csv``, ``pairs.csv``; metrics ``association.*``, per pose source;
-- train: ``embedder.pt``, ``training_curve.png``, ``checkpoints/last.pt``; ``embedding.*``;
+- train (on the pairs of object-like proposals, see ``training_pairs``): ``embedder.pt``,
+  ``training_curve.png``, ``checkpoints/last.pt``; ``embedding.*``;
 - embed: ``embeddings.npy``; with a gallery run, ``embedding.retrieval_r1`` (trained and
   untrained network side by side).
 """
@@ -33,9 +34,16 @@ from perception.association import (
 )
 from perception.crops import CropBank, crop_bank
 from perception.embedder import BoxBatch, CnnEmbedder, Embedder, FrcnnEmbedder, rebuilt
-from perception.evaluation import association_scores, covered, gt_instances, retrieval_r1
+from perception.evaluation import (
+    association_scores,
+    covered,
+    gt_instances,
+    retrieval_queries,
+    retrieval_r1,
+)
 from perception.frcnn import RANDOM, device_of
 from perception.geometric import GeometricProposals
+from perception.objectness import object_cues
 from perception.proposals import GtProposals, ProposalSource
 from perception.sampler import TripletSampler
 from perception.table import (
@@ -307,6 +315,7 @@ def crops_of(seq: Sequence, table: ProposalTable, cfg: EmbeddingConfig, ids=None
         jitter=cfg.crop_jitter_px,
         context=cfg.crop_context,
         use_depth=cfg.use_depth,
+        colour_jitter=cfg.colour_jitter,
     )
 
 
@@ -364,7 +373,14 @@ def train(
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
     table = ProposalTable.read(run / PROPOSALS, len(seq))
-    pairs = read_pairs(run / PAIRS, len(table))
+    associated = read_pairs(run / PAIRS, len(table))
+    pairs = training_pairs(seq, table, associated, cfg)
+    if len(associated) and not len(pairs):
+        raise InputError(
+            run / PAIRS,
+            f"none of its {len(associated)} pairs joins two object-like proposals"
+            " (perception.embedding.objects_only: false trains on them all)",
+        )
     frame_pairs = read_frame_pairs(run / FRAME_PAIRS)
     try:
         sampler = TripletSampler(
@@ -414,10 +430,29 @@ def train(
         "steps_per_s": done / seconds if seconds and done else None,
         "train_seconds": seconds,
         "locations": len(sampler.locations),
+        "pairs": len(pairs),
+        "pairs_associated": len(associated),
     }
     previous = read_metrics(run).get("embedding", {})
     merge_metrics(run, embedding={**previous, **metrics})
     return metrics
+
+
+def training_pairs(
+    seq: Sequence, table: ProposalTable, pairs: Pairs, cfg: EmbeddingConfig
+) -> Pairs:
+    """The associated pairs training draws triplets from: with ``objects_only``, those whose
+    two proposals look like objects (negatives still come from every proposal)."""
+    if not cfg.objects_only or len(pairs) == 0:
+        return pairs
+    used = np.unique(np.concatenate([pairs.frame_a, pairs.frame_b]))
+    like = np.zeros(len(table), bool)
+    for f in used:
+        frame, ids = seq.frame(int(f)), table.ids_of(int(f))
+        cues = object_cues(frame.depth_m, frame.intrinsics.K[0, 0], table.boxes_xyxy_px[ids])
+        like[ids] = cues.object_like(cfg.object_max_extent_m, cfg.object_min_standout)
+    like &= table.score >= cfg.object_min_score
+    return pairs.subset(like[pairs.a] & like[pairs.b])
 
 
 def _resumable_settings(cfg: EmbeddingConfig) -> dict:
@@ -510,19 +545,21 @@ def embed(
         gallery_seq = run_sequence(gallery, config)
         gallery_table = ProposalTable.read(Path(gallery) / PROPOSALS, len(gallery_seq))
         gallery_vectors = _embed_table(model, gallery_seq, gallery_table, cfg, device)
-        metrics["retrieval_r1"] = retrieval_r1(
-            vectors, table.gt_instance, gallery_vectors, gallery_table.gt_instance
-        )
         torch.manual_seed(cfg.seed)  # the same initialisation training started from
         untrained = embedder(cfg)
-        metrics["retrieval_r1_untrained"] = retrieval_r1(
-            _embed_table(untrained, seq, table, cfg, device),
-            table.gt_instance,
-            _embed_table(untrained, gallery_seq, gallery_table, cfg, device),
-            gallery_table.gt_instance,
-        )
+        untrained_vectors = _embed_table(untrained, seq, table, cfg, device)
+        untrained_gallery = _embed_table(untrained, gallery_seq, gallery_table, cfg, device)
+        mine, theirs = table.gt_instance, gallery_table.gt_instance
+        for suffix, only in (("", True), ("_all_queries", False)):
+            metrics[f"retrieval_r1{suffix}"] = retrieval_r1(
+                vectors, mine, gallery_vectors, theirs, only
+            )
+            metrics[f"retrieval_r1_untrained{suffix}"] = retrieval_r1(
+                untrained_vectors, mine, untrained_gallery, theirs, only
+            )
         metrics["gallery"] = str(gallery)
-        metrics["queries"] = int((table.gt_instance > 0).sum())
+        metrics["queries"] = int(retrieval_queries(mine, theirs).sum())
+        metrics["queries_all"] = int(retrieval_queries(mine, theirs, False).sum())
     previous = read_metrics(run).get("embedding", {})
     merge_metrics(run, embedding={**previous, **metrics})
     return metrics

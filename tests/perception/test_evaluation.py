@@ -3,7 +3,13 @@ import pytest
 
 from mapping.frame import BoxAnnotation
 from perception.association import Pairs
-from perception.evaluation import association_scores, covered, gt_instances, retrieval_r1
+from perception.evaluation import (
+    association_scores,
+    covered,
+    gt_instances,
+    retrieval_queries,
+    retrieval_r1,
+)
 from perception.table import ProposalTable
 
 
@@ -58,3 +64,13 @@ def test_retrieval_r1_counts_background_neighbours_as_misses():
     query = np.array([[0.95, 0.05], [0.6, 0.8], [0.0, 1.0]])
     assert retrieval_r1(query, np.array([1, 2, 0]), gallery, gallery_instance) == 0.5
     assert retrieval_r1(query, np.array([0, 0, 0]), gallery, gallery_instance) is None
+
+
+def test_retrieval_r1_scores_answerable_queries_unless_asked_for_all():
+    gallery = np.array([[1.0, 0.0], [0.0, 1.0]])
+    gallery_instance = np.array([1, 0])
+    query = np.array([[0.9, 0.1], [0.1, 0.9]])
+    query_instance = np.array([1, 5])  # instance 5 has no proposal in the gallery
+    assert retrieval_r1(query, query_instance, gallery, gallery_instance) == 1.0
+    assert retrieval_r1(query, query_instance, gallery, gallery_instance, False) == 0.5
+    assert retrieval_queries(query_instance, gallery_instance).tolist() == [True, False]

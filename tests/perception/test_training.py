@@ -2,7 +2,7 @@ import numpy as np
 import torch
 
 from perception.association import Pairs
-from perception.crops import CropBank
+from perception.crops import MEAN, STD, CropBank
 from perception.embedder import BoxBatch, CnnEmbedder
 from perception.sampler import TripletSampler
 from perception.table import ProposalTable
@@ -108,3 +108,15 @@ def test_crop_bank_augments_within_its_jitter():
     torch.testing.assert_close(centred, bank.batch(np.array([0, 1, 2])))
     shifted = bank.batch(np.array([0, 1, 2]), np.random.default_rng(1))
     assert shifted.shape == centred.shape and not torch.equal(shifted, centred)
+
+
+def test_crop_colours_are_kept_without_colour_jitter_and_changed_with_it():
+    rgb = np.random.default_rng(0).integers(0, 256, (4, 20, 20, 3), np.uint8)
+    ids = np.arange(4)
+    plain = CropBank(rgb, None, 16, 2).batch(ids, np.random.default_rng(1))
+    # Shifts and flips move pixels but keep each crop's set of values.
+    for n in ids:
+        window = (rgb[n].astype(np.float32) / 255.0 - MEAN) / STD
+        assert np.isin(plain[n].numpy().round(4), window.transpose(2, 0, 1).round(4)).all()
+    jittered = CropBank(rgb, None, 16, 2, colour_jitter=0.25).batch(ids, np.random.default_rng(1))
+    assert not torch.allclose(jittered, plain)

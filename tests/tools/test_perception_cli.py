@@ -63,12 +63,15 @@ def test_every_stage_writes_its_files_and_metrics(scans):
     assert a["pose_source"] == "gt" and a["pairs"] > 0
     assert 0.0 <= a["precision"] <= 1.0 and 0.0 <= a["recall"] <= 1.0
     assert m["embedding"]["steps"] == 6 and m["embedding"]["kind"] == "cnn"
+    # Training keeps the pairs of object-like proposals: some, not all of a room's segments.
+    assert 0 < m["embedding"]["pairs"] < m["embedding"]["pairs_associated"] == a["pairs"]
     rows = (g1 / "proposals.csv").read_text().splitlines()
     vectors = np.load(g1 / "embeddings.npy")
     assert vectors.shape == (len(rows) - 1, 128)
     np.testing.assert_allclose(np.linalg.norm(vectors, axis=1), 1.0, atol=1e-5)
     e2 = json.loads((g2 / "metrics.json").read_text())["embedding"]
     assert 0.0 <= e2["retrieval_r1"] <= 1.0 and 0.0 <= e2["retrieval_r1_untrained"] <= 1.0
+    assert 0 < e2["queries"] <= e2["queries_all"]
 
 
 def test_association_is_scored_per_pose_source(ssod, scans, perception_world, tmp_path):
@@ -128,6 +131,7 @@ def test_the_paper_path_runs_with_random_weights(ssod, perception_world, tmp_pat
         "perception:\n"
         "  proposals: {source: rpn, rpn_weights: random, rpn_min_size: 64, max_per_frame: 10}\n"
         "  embedding: {kind: frcnn, frcnn_weights: random, frcnn_min_size: 64, steps: 2,"
+        " objects_only: false,"
         " min_crops: 8, frames_per_step: 3, max_triplets: 8}\n"
     )
     for stage in ("propose", "associate", "train", "embed"):
@@ -172,3 +176,39 @@ def test_a_run_folder_of_another_sequence_is_refused(ssod, perception_world, tmp
     code, _, err = ssod("propose", tmp_path / "r", "--sequence", perception_world / "grid_2")
     assert code == 2 and "already a run folder of" in err and "grid_1" in err
     assert (tmp_path / "r" / "proposals.csv").read_text() == before
+
+
+def test_discover_writes_clusters_plots_and_scores(ssod, scans, tmp_path):
+    import shutil
+
+    run = tmp_path / "g1"
+    shutil.copytree(scans / "g1", run)
+    cfg = tmp_path / "d.yaml"
+    cfg.write_text("discovery: {min_members: 2, sweep: [0.4, 0.8], tsne_points: 50}\n")
+    code, stdout, err = ssod("-c", cfg, "discover", run, "--bandwidth", "0.8")
+    assert code == 0, err
+    assert "bandwidth sweep" in stdout
+    doc = json.loads((run / "clusters.json").read_text())
+    assert doc["bandwidth"] == 0.8 and doc["min_members"] == 2
+    rows = (run / "proposals.csv").read_text().splitlines()[1:]
+    sizes = [len(c["members"]) for c in doc["clusters"]]
+    assert sizes == sorted(sizes, reverse=True) and all(s >= 2 for s in sizes)
+    assert sum(sizes) + doc["unclustered"] == len(rows)
+    for member in doc["clusters"][0]["members"]:
+        assert int(rows[member["proposal"]].split(",")[0]) == member["frame"]
+    for name in ("cluster_montage.png", "discovery_pr.png", "tsne.png"):
+        assert (run / name).stat().st_size > 0, name
+    d = json.loads((run / "metrics.json").read_text())["discovery"]
+    assert d["clusters"] == len(doc["clusters"]) and 0.0 <= d["precision"] <= 1.0
+    assert [s["bandwidth"] for s in d["sweep"]] == [0.4, 0.8]
+
+
+def test_discover_without_embeddings_says_what_to_run(ssod, scans, tmp_path):
+    import shutil
+
+    run = tmp_path / "g1"
+    shutil.copytree(scans / "g1", run)
+    (run / "embeddings.npy").unlink()
+    code, _, err = ssod("discover", run)
+    assert code == 2 and "embeddings.npy" in err and "ssod embed" in err
+    assert not (run / "clusters.json").exists()

@@ -1,0 +1,233 @@
+"""The discovery stage on a run folder: ``discover``.
+
+Reads ``proposals.csv`` and ``embeddings.npy`` (``ssod embed``), clusters the embeddings by
+mean-shift and writes, atomically:
+
+- ``clusters.json``: the bandwidth, the least cluster size, and per cluster its id and
+  members (proposal id, frame, frame name, box), largest cluster first;
+- ``cluster_montage.png``: one row of crops per cluster (the largest clusters first);
+- with annotations, ``discovery_pr.png`` (precision/recall over the sweep's bandwidths) and
+  ``tsne.png`` (a 2-D t-SNE of the embeddings coloured by ground-truth instance);
+- metrics ``discovery.*``: ``precision``, ``recall``, ``clusters``, ``bandwidth``,
+  ``clustered`` (proposals in a kept cluster), ``seconds``, and ``sweep``.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+
+from discovery.evaluation import discovery_scores
+from discovery.meanshift import MeanShift, drop_small
+from mapping import imageio
+from mapping.errors import InputError
+from perception.frcnn import device_of
+from perception.table import EMBEDDINGS, NO_ANNOTATIONS, PROPOSALS, ProposalTable
+from tools.config import DiscoveryConfig, SsodConfig
+from tools.runs import merge_metrics, run_sequence, write_config
+
+Progress = Callable[..., None]
+CLUSTERS = "clusters.json"
+
+
+def discover(
+    run: Path, config: SsodConfig, bandwidth: float | None = None, progress: Progress | None = None
+) -> dict:
+    """Mean-shift clusters of the run's embeddings, their files and, with annotations, scores."""
+    run = Path(run)
+    cfg = config.discovery
+    bandwidth = cfg.bandwidth if bandwidth is None else bandwidth
+    seq = run_sequence(run, config)
+    table = ProposalTable.read(run / PROPOSALS, len(seq))
+    vectors = read_embeddings(run / EMBEDDINGS, len(table))
+    write_config(run, config)
+    started = time.perf_counter()
+    if progress:
+        progress("discover", 0, 1)
+    labels = cluster_labels(vectors, bandwidth, cfg)
+    seconds = time.perf_counter() - started
+    imageio.atomic_write_text(run / CLUSTERS, clusters_json(table, seq, labels, bandwidth, cfg))
+    montage = cluster_montage(seq, table, labels, cfg)
+    if montage is not None:
+        imageio.atomic_write_bytes(run / "cluster_montage.png", montage)
+    metrics = {
+        "bandwidth": bandwidth,
+        "clusters": int(labels.max() + 1) if len(labels) else 0,
+        "clustered": int((labels >= 0).sum()),
+        "proposals": len(table),
+        "seconds": seconds,
+    }
+    annotated = table.gt_instance != NO_ANNOTATIONS
+    if annotated.any():
+        scores = discovery_scores(labels[annotated], table.gt_instance[annotated])
+        metrics.update({k: scores[k] for k in ("precision", "recall", "instances")})
+        sweep = []
+        for n, b in enumerate(cfg.sweep):
+            if progress:
+                progress("bandwidth sweep", n, len(cfg.sweep))
+            swept = cluster_labels(vectors, b, cfg) if b != bandwidth else labels
+            s = discovery_scores(swept[annotated], table.gt_instance[annotated])
+            sweep.append(
+                {"bandwidth": b, "precision": s["precision"], "recall": s["recall"],
+                 "clusters": int(swept.max() + 1) if len(swept) else 0}
+            )  # fmt: skip
+        metrics["sweep"] = sweep
+        imageio.atomic_write_bytes(run / "discovery_pr.png", pr_curve(sweep, bandwidth))
+        if cfg.tsne_points:
+            imageio.atomic_write_bytes(
+                run / "tsne.png", tsne_plot(vectors[annotated], table.gt_instance[annotated], cfg)
+            )
+    if progress:
+        progress("discover", 1, 1)
+    merge_metrics(run, discovery=metrics)
+    return metrics
+
+
+def read_embeddings(path: Path, proposals: int) -> np.ndarray:
+    """(N, D) float32 embeddings, one row per proposal, or a clear error."""
+    if not path.is_file():
+        raise InputError(path, "no embeddings: run `ssod embed` on this run folder first")
+    try:
+        vectors = np.load(path, allow_pickle=False)
+    except (ValueError, OSError) as err:
+        raise InputError(path, f"not a .npy array ({err})") from None
+    if vectors.ndim != 2 or len(vectors) != proposals:
+        raise InputError(
+            path, f"shape {vectors.shape} does not match the {proposals} proposals of the table"
+        )
+    if not np.isfinite(vectors).all():
+        raise InputError(path, "holds values that are not finite")
+    return vectors.astype(np.float32, copy=False)
+
+
+def cluster_labels(vectors: np.ndarray, bandwidth: float, cfg: DiscoveryConfig) -> np.ndarray:
+    """(N,) cluster of each embedding, clusters under ``min_members`` dropped (-1)."""
+    if len(vectors) == 0:
+        return np.zeros(0, np.int64)
+    shift = MeanShift(bandwidth, chunk=cfg.chunk, device=device_of(cfg.device))
+    return drop_small(shift.fit(vectors).labels, cfg.min_members)
+
+
+def clusters_json(table: ProposalTable, seq, labels: np.ndarray, bandwidth: float, cfg) -> str:
+    clusters = []
+    for c in range(int(labels.max() + 1) if len(labels) else 0):
+        members = np.flatnonzero(labels == c)
+        clusters.append(
+            {
+                "id": c,
+                "members": [
+                    {
+                        "proposal": int(i),
+                        "frame": int(table.frame[i]),
+                        "name": str(table.name[i]),
+                        "box_xyxy_px": [round(float(v), 2) for v in table.boxes_xyxy_px[i]],
+                    }
+                    for i in members
+                ],
+            }
+        )
+    document = {
+        "bandwidth": bandwidth,
+        "min_members": cfg.min_members,
+        "sequence": str(getattr(seq, "root", "")),
+        "unclustered": int((labels < 0).sum()),
+        "clusters": clusters,
+    }
+    return json.dumps(document, indent=1) + "\n"
+
+
+def cluster_montage(seq, table: ProposalTable, labels: np.ndarray, cfg) -> bytes | None:
+    """PNG bytes: a row of up to ``montage_crops`` crops for each of the largest clusters."""
+    import cv2
+
+    from perception.crops import crop_bank
+
+    count = min(cfg.montage_clusters, int(labels.max() + 1) if len(labels) else 0)
+    if count == 0:
+        return None
+    rng = np.random.default_rng(cfg.seed)
+    rows = []
+    for c in range(count):
+        members = np.flatnonzero(labels == c)
+        rows.append(np.sort(rng.choice(members, min(cfg.montage_crops, len(members)), False)))
+    wanted = np.concatenate(rows)
+    groups = [wanted[table.frame[wanted] == f] for f in np.unique(table.frame[wanted])]
+    frames = ((seq.frame(int(table.frame[g[0]])), g, table.boxes_xyxy_px[g]) for g in groups)
+    side = 64
+    bank = crop_bank(frames, len(table), size=side, jitter=0)
+    canvas = np.full((count * (side + 4), cfg.montage_crops * (side + 4) + 40, 3), 255, np.uint8)
+    for r, ids in enumerate(rows):
+        y = r * (side + 4) + 2
+        cv2.putText(canvas, str(r), (2, y + side // 2), cv2.FONT_HERSHEY_SIMPLEX, 0.45, 0, 1)
+        for k, i in enumerate(ids):
+            x = 40 + k * (side + 4)
+            canvas[y : y + side, x : x + side] = bank.rgb[i]
+    ok, png = cv2.imencode(".png", canvas[:, :, ::-1])
+    return png.tobytes() if ok else None
+
+
+def pr_curve(sweep: list[dict], chosen: float) -> bytes:
+    """PNG bytes: discovery precision against recall, each point labelled by its bandwidth."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(5, 4), dpi=100)
+    points = [s for s in sweep if s["precision"] is not None]
+    ax.plot([s["recall"] for s in points], [s["precision"] for s in points], "o-", color="C0")
+    for s in points:
+        style = {"weight": "bold"} if s["bandwidth"] == chosen else {}
+        ax.annotate(f"{s['bandwidth']:g}", (s["recall"], s["precision"]), fontsize=8, **style)
+    ax.set_xlabel("recall")
+    ax.set_ylabel("precision")
+    ax.set_xlim(0, 1.02)
+    ax.set_ylim(0, 1.02)
+    ax.set_title("discovery over bandwidths")
+    fig.tight_layout()
+    return _png(fig)
+
+
+def tsne_plot(vectors: np.ndarray, instance: np.ndarray, cfg) -> bytes:
+    """PNG bytes: a 2-D t-SNE of (a sample of) the embeddings, coloured by instance, background
+    grey."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from sklearn.manifold import TSNE
+
+    rng = np.random.default_rng(cfg.seed)
+    pick = np.arange(len(vectors))
+    if len(pick) > cfg.tsne_points:
+        pick = np.sort(rng.choice(pick, cfg.tsne_points, replace=False))
+    fig, ax = plt.subplots(figsize=(6, 6), dpi=100)
+    if len(pick) >= 5:
+        perplexity = min(30.0, (len(pick) - 1) / 3)
+        xy = TSNE(2, perplexity=perplexity, random_state=cfg.seed, init="pca").fit_transform(
+            vectors[pick]
+        )
+        inst = instance[pick]
+        bg = inst <= 0
+        ax.scatter(xy[bg, 0], xy[bg, 1], s=3, color="0.8", label="background")
+        ax.scatter(xy[~bg, 0], xy[~bg, 1], s=6, c=inst[~bg] % 20, cmap="tab20")
+        ax.legend(loc="upper right", fontsize=8)
+    ax.set_title("embeddings (t-SNE), coloured by instance")
+    ax.set_xticks([])
+    ax.set_yticks([])
+    fig.tight_layout()
+    return _png(fig)
+
+
+def _png(fig) -> bytes:
+    import matplotlib.pyplot as plt
+
+    buffer = io.BytesIO()
+    fig.savefig(buffer, format="png")
+    plt.close(fig)
+    return buffer.getvalue()
