@@ -14,7 +14,6 @@ mean-shift and writes, atomically:
 
 from __future__ import annotations
 
-import io
 import json
 import time
 from collections.abc import Callable
@@ -29,6 +28,7 @@ from mapping.errors import InputError
 from perception.frcnn import device_of
 from perception.table import EMBEDDINGS, NO_ANNOTATIONS, PROPOSALS, ProposalTable
 from tools.config import DiscoveryConfig, SsodConfig
+from tools.figures import png_bytes, pyplot
 from tools.runs import merge_metrics, run_sequence, write_config
 
 Progress = Callable[..., None]
@@ -173,12 +173,7 @@ def cluster_montage(seq, table: ProposalTable, labels: np.ndarray, cfg) -> bytes
 
 def pr_curve(sweep: list[dict], chosen: float) -> bytes:
     """PNG bytes: discovery precision against recall, each point labelled by its bandwidth."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(5, 4), dpi=100)
+    fig, ax = pyplot().subplots(figsize=(5, 4), dpi=100)
     points = [s for s in sweep if s["precision"] is not None]
     ax.plot([s["recall"] for s in points], [s["precision"] for s in points], "o-", color="C0")
     for s in points:
@@ -190,23 +185,19 @@ def pr_curve(sweep: list[dict], chosen: float) -> bytes:
     ax.set_ylim(0, 1.02)
     ax.set_title("discovery over bandwidths")
     fig.tight_layout()
-    return _png(fig)
+    return png_bytes(fig)
 
 
 def tsne_plot(vectors: np.ndarray, instance: np.ndarray, cfg) -> bytes:
     """PNG bytes: a 2-D t-SNE of (a sample of) the embeddings, coloured by instance, background
     grey."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
     from sklearn.manifold import TSNE
 
     rng = np.random.default_rng(cfg.seed)
     pick = np.arange(len(vectors))
     if len(pick) > cfg.tsne_points:
         pick = np.sort(rng.choice(pick, cfg.tsne_points, replace=False))
-    fig, ax = plt.subplots(figsize=(6, 6), dpi=100)
+    fig, ax = pyplot().subplots(figsize=(6, 6), dpi=100)
     if len(pick) >= 5:
         perplexity = min(30.0, (len(pick) - 1) / 3)
         xy = TSNE(2, perplexity=perplexity, random_state=cfg.seed, init="pca").fit_transform(
@@ -221,13 +212,4 @@ def tsne_plot(vectors: np.ndarray, instance: np.ndarray, cfg) -> bytes:
     ax.set_xticks([])
     ax.set_yticks([])
     fig.tight_layout()
-    return _png(fig)
-
-
-def _png(fig) -> bytes:
-    import matplotlib.pyplot as plt
-
-    buffer = io.BytesIO()
-    fig.savefig(buffer, format="png")
-    plt.close(fig)
-    return buffer.getvalue()
+    return png_bytes(fig)

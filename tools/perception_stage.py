@@ -60,6 +60,7 @@ from perception.table import (
 )
 from perception.training import Trainer, TrainingSettings, embed_all
 from tools.config import EmbeddingConfig, PerceptionConfig, SsodConfig
+from tools.figures import png_bytes, pyplot
 from tools.runs import merge_metrics, read_metrics, run_sequence, write_config
 
 Progress = Callable[..., None]
@@ -476,12 +477,7 @@ def save_torch(obj, path: Path) -> None:
 
 
 def plot_curve(losses: list[float], path: Path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(6, 3.5), dpi=100)
+    fig, ax = pyplot().subplots(figsize=(6, 3.5), dpi=100)
     steps = np.arange(1, len(losses) + 1)
     ax.plot(steps, losses, color="0.8", lw=0.8, label="step")
     window = max(1, min(100, len(losses) // 10))
@@ -492,10 +488,7 @@ def plot_curve(losses: list[float], path: Path) -> None:
     ax.set_ylabel("triplet loss")
     ax.legend()
     fig.tight_layout()
-    buffer = io.BytesIO()
-    fig.savefig(buffer, format="png")
-    plt.close(fig)
-    imageio.atomic_write_bytes(path, buffer.getvalue())
+    imageio.atomic_write_bytes(path, png_bytes(fig))
 
 
 # ---- embed ----
