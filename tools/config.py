@@ -401,6 +401,11 @@ class DiscoveryConfig(Section):
 
     bandwidth: float = Field(0.6, gt=0, le=2, description="Mean-shift bandwidth (flat kernel).")
     min_members: int = Field(8, ge=1, description="Clusters with fewer proposals are dropped.")
+    objects_only: bool = Field(
+        False,
+        description="Cluster only the object-like proposals (perception.embedding's object_*"
+        " thresholds); the rest stay unclustered.",
+    )
     sweep: list[float] = Field(
         default_factory=lambda: [0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 1.0],
         description="Bandwidths of the precision/recall curve (with annotations).",

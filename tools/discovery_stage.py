@@ -29,6 +29,7 @@ from perception.frcnn import device_of
 from perception.table import EMBEDDINGS, NO_ANNOTATIONS, PROPOSALS, ProposalTable
 from tools.config import DiscoveryConfig, SsodConfig
 from tools.figures import png_bytes, pyplot
+from tools.perception_stage import object_like
 from tools.runs import merge_metrics, run_sequence, write_config
 
 Progress = Callable[..., None]
@@ -49,7 +50,12 @@ def discover(
     started = time.perf_counter()
     if progress:
         progress("discover", 0, 1)
-    labels = cluster_labels(vectors, bandwidth, cfg)
+    chosen = (
+        object_like(seq, table, config.perception.embedding)
+        if cfg.objects_only
+        else np.ones(len(table), bool)
+    )
+    labels = cluster_labels(vectors, bandwidth, cfg, chosen)
     seconds = time.perf_counter() - started
     imageio.atomic_write_text(run / CLUSTERS, clusters_json(table, seq, labels, bandwidth, cfg))
     montage = cluster_montage(seq, table, labels, cfg)
@@ -57,6 +63,7 @@ def discover(
         imageio.atomic_write_bytes(run / "cluster_montage.png", montage)
     metrics = {
         "bandwidth": bandwidth,
+        "objects_only": cfg.objects_only,
         "clusters": int(labels.max() + 1) if len(labels) else 0,
         "clustered": int((labels >= 0).sum()),
         "proposals": len(table),
@@ -70,7 +77,7 @@ def discover(
         for n, b in enumerate(cfg.sweep):
             if progress:
                 progress("bandwidth sweep", n, len(cfg.sweep))
-            swept = cluster_labels(vectors, b, cfg) if b != bandwidth else labels
+            swept = cluster_labels(vectors, b, cfg, chosen) if b != bandwidth else labels
             s = discovery_scores(swept[annotated], table.gt_instance[annotated])
             sweep.append(
                 {"bandwidth": b, "precision": s["precision"], "recall": s["recall"],
@@ -105,12 +112,18 @@ def read_embeddings(path: Path, proposals: int) -> np.ndarray:
     return vectors.astype(np.float32, copy=False)
 
 
-def cluster_labels(vectors: np.ndarray, bandwidth: float, cfg: DiscoveryConfig) -> np.ndarray:
-    """(N,) cluster of each embedding, clusters under ``min_members`` dropped (-1)."""
-    if len(vectors) == 0:
-        return np.zeros(0, np.int64)
+def cluster_labels(
+    vectors: np.ndarray, bandwidth: float, cfg: DiscoveryConfig, chosen: np.ndarray | None = None
+) -> np.ndarray:
+    """(N,) cluster of each embedding (of the ``chosen`` ones; the rest -1), clusters under
+    ``min_members`` dropped (-1)."""
+    labels = np.full(len(vectors), -1, np.int64)
+    chosen = np.ones(len(vectors), bool) if chosen is None else chosen
+    if not chosen.any():
+        return labels
     shift = MeanShift(bandwidth, chunk=cfg.chunk, device=device_of(cfg.device))
-    return drop_small(shift.fit(vectors).labels, cfg.min_members)
+    labels[chosen] = shift.fit(vectors[chosen]).labels
+    return drop_small(labels, cfg.min_members)
 
 
 def clusters_json(table: ProposalTable, seq, labels: np.ndarray, bandwidth: float, cfg) -> str:

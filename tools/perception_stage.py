@@ -447,13 +447,24 @@ def training_pairs(
     if not cfg.objects_only or len(pairs) == 0:
         return pairs
     used = np.unique(np.concatenate([pairs.frame_a, pairs.frame_b]))
+    like = object_like(seq, table, cfg, used)
+    return pairs.subset(like[pairs.a] & like[pairs.b])
+
+
+def object_like(
+    seq: Sequence, table: ProposalTable, cfg: EmbeddingConfig, frames=None
+) -> np.ndarray:
+    """(N,) bool: the proposals (of ``frames``, default all) that look like objects by
+    ``cfg``'s thresholds (perception/objectness.py and the proposal score)."""
     like = np.zeros(len(table), bool)
-    for f in used:
-        frame, ids = seq.frame(int(f)), table.ids_of(int(f))
+    for f in range(table.frames) if frames is None else frames:
+        ids = table.ids_of(int(f))
+        if len(ids) == 0:
+            continue
+        frame = seq.frame(int(f))
         cues = object_cues(frame.depth_m, frame.intrinsics.K[0, 0], table.boxes_xyxy_px[ids])
         like[ids] = cues.object_like(cfg.object_max_extent_m, cfg.object_min_standout)
-    like &= table.score >= cfg.object_min_score
-    return pairs.subset(like[pairs.a] & like[pairs.b])
+    return like & (table.score >= cfg.object_min_score)
 
 
 def _resumable_settings(cfg: EmbeddingConfig) -> dict:

@@ -212,3 +212,15 @@ def test_discover_without_embeddings_says_what_to_run(ssod, scans, tmp_path):
     code, _, err = ssod("discover", run)
     assert code == 2 and "embeddings.npy" in err and "ssod embed" in err
     assert not (run / "clusters.json").exists()
+
+
+def test_discover_can_cluster_only_object_like_proposals(ssod, scans, tmp_path):
+    import shutil
+
+    run = tmp_path / "g1"
+    shutil.copytree(scans / "g1", run)
+    cfg = tmp_path / "d.yaml"
+    cfg.write_text("discovery: {objects_only: true, min_members: 1, sweep: [0.8]}\n")
+    assert ssod("-c", cfg, "discover", run)[0] == 0
+    d = json.loads((run / "metrics.json").read_text())["discovery"]
+    assert d["objects_only"] is True and 0 < d["clustered"] < d["proposals"]
