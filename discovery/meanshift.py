@@ -93,18 +93,23 @@ class MeanShift:
 
     def _distinct(self, means: torch.Tensor, counts: torch.Tensor):
         """Means ranked by strength (ties: the larger mean in lexicographic order, as
-        scikit-learn sorts); each drops the weaker means within the bandwidth of it."""
+        scikit-learn sorts); each drops the weaker means within the bandwidth of it, found by
+        scikit-learn's radius query (no seeds x seeds distance matrix)."""
+        from sklearn.neighbors import NearestNeighbors
+
         if len(means) == 0:
             return means, counts
         order = _lexsort_descending(means, counts)
         means, counts = means[order], counts[order]
-        keep = torch.ones(len(means), dtype=torch.bool, device=means.device)
-        near = torch.cdist(means, means) <= self.bandwidth
-        for i in range(len(means)):
+        flat = means.cpu().numpy()
+        index = NearestNeighbors(radius=self.bandwidth).fit(flat)
+        keep = np.ones(len(flat), dtype=bool)
+        for i in range(len(flat)):
             if keep[i]:
-                keep &= ~near[i]
+                keep[index.radius_neighbors(flat[i : i + 1], return_distance=False)[0]] = False
                 keep[i] = True
-        return means[keep], counts[keep]
+        chosen = torch.as_tensor(np.flatnonzero(keep), device=means.device)
+        return means[chosen], counts[chosen]
 
 
 def _lexsort_descending(means: torch.Tensor, counts: torch.Tensor) -> torch.Tensor:
@@ -119,9 +124,8 @@ def drop_small(labels: np.ndarray, min_members: int) -> np.ndarray:
     by decreasing size (ties: the lower old label first)."""
     labels = np.asarray(labels)
     ids, sizes = np.unique(labels[labels >= 0], return_counts=True)
-    kept = ids[sizes >= min_members]
-    kept = kept[np.lexsort((kept, -sizes[sizes >= min_members]))]
-    out = np.full(len(labels), -1, np.int64)
-    for new, old in enumerate(kept):
-        out[labels == old] = new
-    return out
+    big = sizes >= min_members
+    kept = ids[big][np.lexsort((ids[big], -sizes[big]))]
+    renumbered = np.full(int(ids.max()) + 1 if len(ids) else 0, -1, np.int64)
+    renumbered[kept] = np.arange(len(kept))
+    return np.where(labels >= 0, renumbered[np.maximum(labels, 0)], -1)

@@ -30,15 +30,6 @@ class ObjectCues:
     extent_m: np.ndarray
     standout: np.ndarray
 
-    @staticmethod
-    def concatenate(parts: list[ObjectCues]) -> ObjectCues:
-        if not parts:
-            return ObjectCues(np.zeros(0), np.zeros(0))
-        return ObjectCues(
-            np.concatenate([p.extent_m for p in parts]),
-            np.concatenate([p.standout for p in parts]),
-        )
-
     def object_like(self, max_extent_m: float, min_standout: float) -> np.ndarray:
         """(N,) bool: small enough and standing out enough (a box without depth is not)."""
         small = np.nan_to_num(self.extent_m, nan=np.inf) <= max_extent_m

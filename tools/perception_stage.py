@@ -58,7 +58,7 @@ from perception.table import (
     write_frame_pairs,
     write_pairs,
 )
-from perception.training import Trainer, TrainingSettings, embed_all
+from perception.training import Inputs, Trainer, TrainingSettings, embed_all
 from tools.config import EmbeddingConfig, PerceptionConfig, SsodConfig
 from tools.figures import png_bytes, pyplot
 from tools.runs import merge_metrics, read_metrics, run_sequence, write_config
@@ -126,6 +126,15 @@ def embedder(cfg: EmbeddingConfig) -> Embedder:
             dim=cfg.dim, weights=_weights(cfg.frcnn_weights), min_size=cfg.frcnn_min_size
         )
     return CnnEmbedder(dim=cfg.dim, in_channels=4 if cfg.use_depth else 3, width=cfg.width)
+
+
+def initial_embedder(cfg: EmbeddingConfig) -> Embedder:
+    """The embedder as training starts it: built right after seeding torch with ``cfg.seed``
+    (``embed`` scores this same initialisation as the untrained baseline)."""
+    import torch
+
+    torch.manual_seed(cfg.seed)
+    return embedder(cfg)
 
 
 def training_settings(cfg: EmbeddingConfig) -> TrainingSettings:
@@ -299,13 +308,12 @@ def _association_figures(outcome: AssociationOutcome, rule: AssociationRule) -> 
 
 def crops_of(seq: Sequence, table: ProposalTable, cfg: EmbeddingConfig, ids=None) -> CropBank:
     """The crop bank of a run's proposals (of ``ids`` only, the rest left blank)."""
-    wanted = None if ids is None else set(int(i) for i in ids)
+    wanted = np.ones(len(table), bool) if ids is None else np.isin(np.arange(len(table)), ids)
 
     def frames():
         for f in range(table.frames):
             own = table.ids_of(f)
-            if wanted is not None:
-                own = np.array([i for i in own if i in wanted], np.int64)
+            own = own[wanted[own]]
             if len(own):
                 yield seq.frame(f), own, table.boxes_xyxy_px[own]
 
@@ -389,8 +397,7 @@ def train(
         )
     except ValueError as err:
         raise InputError(run / PAIRS, str(err)) from None
-    torch.manual_seed(cfg.seed)  # embed's untrained baseline starts from the same weights
-    model = embedder(cfg)
+    model = initial_embedder(cfg)
     device = device_of(cfg.device)
     used = np.unique(np.concatenate([pairs.a, pairs.b, *_frames_ids(table, pairs)]))
     inputs = model_inputs(model, seq, table, cfg, used)
@@ -530,7 +537,6 @@ def embed(
 ) -> dict:
     """Embed every proposal of the run into ``embeddings.npy``; with a ``gallery`` run (scan 1),
     retrieval R@1 of this run's instance proposals against it, trained and untrained."""
-    import torch
 
     run = Path(run)
     seq = run_sequence(run, config)
@@ -540,7 +546,8 @@ def embed(
     device = device_of(config.perception.embedding.device)
     if progress:
         progress("embed", 0, 1)
-    vectors = _embed_table(model, seq, table, cfg, device)
+    inputs = model_inputs(model, seq, table, cfg)
+    vectors = _embed_table(model, inputs, table, device)
     imageio.atomic_write_bytes(run / EMBEDDINGS, _npy(vectors))
     if progress:
         progress("embed", 1, 1)
@@ -548,11 +555,11 @@ def embed(
     if gallery is not None:
         gallery_seq = run_sequence(gallery, config)
         gallery_table = ProposalTable.read(Path(gallery) / PROPOSALS, len(gallery_seq))
-        gallery_vectors = _embed_table(model, gallery_seq, gallery_table, cfg, device)
-        torch.manual_seed(cfg.seed)  # the same initialisation training started from
-        untrained = embedder(cfg)
-        untrained_vectors = _embed_table(untrained, seq, table, cfg, device)
-        untrained_gallery = _embed_table(untrained, gallery_seq, gallery_table, cfg, device)
+        gallery_inputs = model_inputs(model, gallery_seq, gallery_table, cfg)
+        gallery_vectors = _embed_table(model, gallery_inputs, gallery_table, device)
+        untrained = initial_embedder(cfg)
+        untrained_vectors = _embed_table(untrained, inputs, table, device)
+        untrained_gallery = _embed_table(untrained, gallery_inputs, gallery_table, device)
         mine, theirs = table.gt_instance, gallery_table.gt_instance
         for suffix, only in (("", True), ("_all_queries", False)):
             metrics[f"retrieval_r1{suffix}"] = retrieval_r1(
@@ -569,10 +576,10 @@ def embed(
     return metrics
 
 
-def _embed_table(model: Embedder, seq: Sequence, table: ProposalTable, cfg, device) -> np.ndarray:
+def _embed_table(model: Embedder, inputs: Inputs, table: ProposalTable, device) -> np.ndarray:
+    """(N, dim) embeddings of the table's proposals from ``model_inputs``' inputs."""
     if len(table) == 0:
         return np.zeros((0, model.dim), np.float32)
-    inputs = model_inputs(model, seq, table, cfg)
     groups = (
         [table.ids_of(f) for f in range(table.frames)] if model.input_kind == "images" else None
     )
