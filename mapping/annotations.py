@@ -18,6 +18,7 @@ from mapping.frame import BoxAnnotation, Instance, Neighbor
 INSTANCE_MAP = "instance_id_map.txt"
 INSTANCE_CATEGORIES = "instance_categories.txt"
 VISIBILITY = "box_visibility.json"
+INSTANCE_BOXES = "instance_boxes.json"
 CATEGORIES = ("can", "bottle", "box", "soap", "other")
 MOVES = ("forward", "backward", "left", "right", "rotate_cw", "rotate_ccw")
 
@@ -72,6 +73,36 @@ def read_instance_map(folder: str | Path) -> dict[int, Instance]:
         category = categories.get(name) or category_from_name(name)
         instances[instance_id] = Instance(instance_id, name, category)
     return instances
+
+
+def read_instance_boxes(folder: str | Path) -> dict[int, dict[str, Any]] | None:
+    """The instances' 3D boxes of a scene folder's ``instance_boxes.json``, None without one.
+
+    The file (ours, written with synthetic worlds) maps each instance id to
+    ``{"centre_m": [x, y, z], "size_m": [sx, sy, sz], "yaw_rad": a}`` in the world frame of
+    the scene's ground-truth poses: the box's centre, its sides along its own axes, and its
+    turn about the world's z axis.
+    """
+    path = Path(folder) / INSTANCE_BOXES
+    if not path.is_file():
+        return None
+    document = _load_json(path)
+    instances = document.get("instances") if isinstance(document, dict) else None
+    if not isinstance(instances, dict):
+        raise InputError(path, "expected {'instances': {id: {centre_m, size_m, yaw_rad}}}")
+    out = {}
+    for key, box in instances.items():
+        try:
+            centre = [float(v) for v in box["centre_m"]]
+            size = [float(v) for v in box["size_m"]]
+            out[int(key)] = {"centre_m": centre, "size_m": size, "yaw_rad": float(box["yaw_rad"])}
+        except (KeyError, TypeError, ValueError):
+            raise InputError(
+                path, f"instance {key!r}: needs centre_m, size_m and yaw_rad"
+            ) from None
+        if len(centre) != 3 or len(size) != 3 or not all(map(math.isfinite, centre + size)):
+            raise InputError(path, f"instance {key!r}: centre_m and size_m need 3 finite numbers")
+    return out
 
 
 def category_from_name(name: str) -> str:

@@ -75,7 +75,7 @@ class Trainer:
         triplets = self.sampler.sample(self.rng)
         ids = triplets.ids
         batch = self.inputs(ids, self.rng)
-        embeddings = self.model(_on(batch, self.device))
+        embeddings = self.model(on_device(batch, self.device))
         indices = self._indices(triplets, ids, embeddings)
         loss = self.loss(embeddings, indices_tuple=indices)
         self.optimizer.zero_grad(set_to_none=True)
@@ -129,7 +129,7 @@ def _components(ids: np.ndarray, triplets: Triplets) -> np.ndarray:
     return connected_components(graph, directed=False)[1]
 
 
-def _on(batch: BoxBatch, device: torch.device) -> BoxBatch:
+def on_device(batch: BoxBatch, device: torch.device) -> BoxBatch:
     if device.type == "cpu":
         return batch
     return BoxBatch(
@@ -159,5 +159,5 @@ def embed_all(
     )
     for ids in chunks:
         if len(ids):
-            out[ids] = model(_on(inputs(ids, None), device)).cpu().numpy()
+            out[ids] = model(on_device(inputs(ids, None), device)).cpu().numpy()
     return out

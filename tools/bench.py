@@ -49,6 +49,20 @@ TARGETS = {
     "embedding_retrieval_r1": (">=", 0.60),
     "embedding_r1_vs_untrained": (">=", 2.0),
     "embedding_train_seconds_2000": ("<=", 300.0),
+    "discovery_precision": (">=", 0.95),
+    "discovery_recall": (">=", 0.75),
+    "ssod_dist_map50_k1": (">=", 0.25),
+    "ssod_dist_map50_k5": (">=", 0.35),
+    "ssod_dist_k1_vs_supervised": (">=", 2.0),
+    "ssod_dist_rises_with_k": (">=", 0.0),
+    "ssod_cluster_map50": (">=", 0.45),
+    "ssod_cluster_minus_dist_k5": (">=", 0.0),
+    "moved_precision": (">=", 1.0),
+    "moved_recall": (">=", 1.0),
+    "objects_found_share": (">=", 1.0),
+    "objects_centroid_err_m_median_gt": ("<=", 0.05),
+    "objects_centroid_err_m_median_est": ("<=", 0.10),
+    "meanshift_20k_seconds": ("<=", 60.0),
 }
 KINDS = ("trajectory", "grid")
 PAPER_SWEEP = (0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7)  # IoU thresholds the paper's rule is run at
@@ -141,6 +155,10 @@ def run_bench(config: SsodConfig, progress=None) -> dict:
             for kind in KINDS:
                 row.update(perception_rows(Path(tmp) / "world", runs, kind, config, progress, seed))
         worlds.append(row)
+    if progress:
+        progress("mean-shift on 20,000 embeddings")
+    timing = {"meanshift_20k_seconds": meanshift_seconds()}
+    worlds.append({"seed": "all", **timing})
     results = {
         "machine": {
             "python": platform.python_version(),
@@ -268,6 +286,8 @@ def perception_rows(world: Path, runs: Path, kind: str, config: SsodConfig, prog
         if source == "geometric":
             row[f"proposals_fps.{tag}"] = p["fps"]
         row.update(association_rows(scan1, cfg, tag))
+        if source == "gt" and not config.bench.embedding_gt:
+            continue  # the embedder on annotated boxes is an optional reference
         try:
             t = stage.train(scan1, cfg)
         except InputError as err:  # a capture too short to associate anything
@@ -290,7 +310,92 @@ def perception_rows(world: Path, runs: Path, kind: str, config: SsodConfig, prog
         row[f"embedding_pairs_associated.{tag}"] = t["pairs_associated"]
         if t["steps"] == 2000:
             row[f"embedding_train_seconds_2000.{tag}"] = t["train_seconds"]
+        if source == "geometric":
+            if progress:
+                progress(f"world {seed}: {kind} discovery, few-shot detection, objects")
+            row.update(discovery_rows(scan1, scan2, cfg, kind))
     return row
+
+
+def discovery_rows(scan1: Path, scan2: Path, config: SsodConfig, kind: str) -> dict:
+    """Discovery on scan 1, few-shot detection from scan 1 to scan 2, the object maps of both
+    (scan 1 with its estimated and with ground-truth poses) and what moved between them."""
+    import shutil
+
+    from tools import perception_stage as stage
+    from tools.config import with_overrides
+    from tools.discovery_stage import discover
+    from tools.fewshot_stage import fewshot
+    from tools.objects_stage import moved, object_map
+
+    row = {}
+    stage.embed(scan1, config)
+    d = discover(scan1, config)
+    row[f"discovery_precision.{kind}"] = d.get("precision")
+    row[f"discovery_recall.{kind}"] = d.get("recall")
+    row[f"discovery_clusters.{kind}"] = d["clusters"]
+    row[f"discovery_instances.{kind}"] = d.get("instances")
+    row[f"discovery_precision_all_instances.{kind}"] = d.get("precision_all_instances")
+    row[f"discovery_recall_all_instances.{kind}"] = d.get("recall_all_instances")
+    row[f"discovery_sweep.{kind}"] = [
+        [s["bandwidth"], s["precision"], s["recall"]] for s in d.get("sweep", [])
+    ]
+    f = fewshot(scan1, scan2, config)
+    dist, sup = f["ssod_dist"]["map50"], f["baseline"]["supervised"]["map50"]
+    for k, v in dist.items():
+        row[f"ssod_dist_map50_{k}.{kind}"] = v
+        row[f"supervised_map50_{k}.{kind}"] = sup.get(k)
+    for k, v in f["baseline"]["untrained"]["map50"].items():
+        row[f"untrained_map50_{k}.{kind}"] = v
+    if dist.get("k1") is not None and sup.get("k1"):
+        row[f"ssod_dist_k1_vs_supervised.{kind}"] = dist["k1"] / sup["k1"]
+    ks = sorted(dist, key=lambda k: int(k[1:]))
+    row[f"ssod_dist_rises_with_k.{kind}"] = min(
+        (dist[b] - dist[a] for a, b in zip(ks, ks[1:])), default=None
+    )
+    cluster = f["ssod_cluster"]
+    row[f"ssod_cluster_map50.{kind}"] = cluster["map50"]
+    row[f"ssod_cluster_labels_spent.{kind}"] = cluster["labels_spent"]
+    if cluster["map50"] is not None and dist.get("k5") is not None:
+        row[f"ssod_cluster_minus_dist_k5.{kind}"] = cluster["map50"] - dist["k5"]
+    row[f"ssod_dist_per_category_k5.{kind}"] = f["ssod_dist"]["per_category"].get("k5")
+    row[f"fewshot_seconds.{kind}"] = f["fewshot"]["seconds"]
+    est = object_map(scan1, config)
+    truth = scan1.with_name(scan1.name + "_gtposes")
+    shutil.copytree(scan1, truth)
+    gt_config = with_overrides(config, "objects", poses="gt")
+    gt = object_map(truth, gt_config)
+    row[f"objects_count.{kind}"] = gt["count"]
+    row[f"objects_merged.{kind}"] = gt["merged"]
+    if gt.get("instances_seen8"):
+        row[f"objects_found_share.{kind}"] = gt["instances_found"] / gt["instances_seen8"]
+    row[f"objects_centroid_err_m_median_gt.{kind}"] = gt.get("centroid_err_m_median")
+    row[f"objects_centroid_err_m_median_est.{kind}"] = est.get("centroid_err_m_median")
+    row[f"objects_discovery_after_merge.{kind}"] = gt.get("discovery_after_merge")
+    discover(scan2, config)
+    object_map(scan2, gt_config)
+    m = moved(truth, scan2, config)
+    row[f"moved_precision.{kind}"] = m.get("precision")
+    row[f"moved_recall.{kind}"] = m.get("recall")
+    row[f"moved_judged.{kind}"] = m.get("judged")
+    return row
+
+
+def meanshift_seconds(count: int = 20000, dim: int = 128, bandwidth: float = 0.6) -> float:
+    """Seconds the chunked mean-shift takes on ``count`` unit vectors: blobs of a few hundred
+    views (objects) in a diffuse crowd (background), as discovery meets them."""
+    from discovery.meanshift import MeanShift
+
+    rng = np.random.default_rng(0)
+    centres = rng.normal(size=(60, dim))
+    centres /= np.linalg.norm(centres, axis=1, keepdims=True)
+    blobs = centres[rng.integers(0, 60, count // 2)] + rng.normal(0, 0.02, (count // 2, dim))
+    crowd = rng.normal(size=(count - count // 2, dim))
+    vectors = np.vstack([blobs, crowd]).astype(np.float32)
+    vectors /= np.linalg.norm(vectors, axis=1, keepdims=True)
+    started = time.perf_counter()
+    MeanShift(bandwidth).fit(vectors)
+    return time.perf_counter() - started
 
 
 def association_rows(run: Path, config: SsodConfig, tag: str) -> dict:

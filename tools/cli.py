@@ -396,6 +396,127 @@ def discover_command(
         console.print(table)
 
 
+@app.command("label")
+def label_command(
+    run: Annotated[Path, typer.Argument(help="A run folder with clusters.json.")],
+    redo: Annotated[bool, typer.Option("--redo", help="Ask again for answered clusters.")] = False,
+    limit: Annotated[
+        int | None, typer.Option("--limit", help="Ask about the largest N clusters only.")
+    ] = None,
+) -> None:
+    """Name whole clusters (SSOD-Cluster's labels, no boxes drawn) -> labels.yaml. Each
+    cluster's crops are written to label_views/; Enter skips a cluster, q stops (answers so
+    far are kept, and a rerun goes on from there)."""
+    from tools.labelling import label
+
+    def ask(question: str, default: str) -> str:
+        return typer.prompt(question, default=default, show_default=bool(default))
+
+    def tell(line: str) -> None:
+        console.print(escape(line))
+
+    result = label(run, _config(), ask, tell, redo=redo, limit=limit)
+    console.print(
+        f"{len(result['clusters'])} clusters named, {len(result['skipped'])} skipped: "
+        f"{escape(str(Path(run) / 'labels.yaml'))}"
+    )
+
+
+@app.command("fewshot")
+def fewshot_command(
+    train_run: Annotated[Path, typer.Argument(help="Run folder of the training scan.")],
+    test_run: Annotated[Path, typer.Argument(help="Run folder of the test scan.")],
+    labels: Annotated[
+        Path | None,
+        typer.Option(
+            "--labels",
+            help="labels.yaml naming clusters (default: the training "
+            "run's, else the oracle on the annotations).",
+        ),
+    ] = None,  # fmt: skip
+) -> None:
+    """Few-shot detection scored on the test scan: SSOD-Dist by k, SSOD-Cluster, and the
+    supervised and untrained baselines -> TEST_RUN/fewshot/ (COCO files, detectors, plot)."""
+    from tools.fewshot_stage import fewshot
+
+    summary = _run_stage(fewshot, train_run, test_run, _config(), labels=labels)
+    _show_fewshot(summary)
+    console.print(f"COCO files and detectors in {escape(str(Path(test_run) / 'fewshot'))}")
+
+
+def _show_fewshot(summary: dict) -> None:
+    rows = (
+        ("SSOD-Dist", summary["ssod_dist"]),
+        ("supervised", summary["baseline"]["supervised"]),
+        ("untrained NN", summary["baseline"]["untrained"]),
+    )
+    shots = sorted({k for _, r in rows for k in r["map50"]}, key=lambda k: int(k[1:]))
+    table = Table("method", *shots, title="mAP @ IoU 0.5 (per instance, mean over draws)")
+    for name, r in rows:
+        if r["map50"]:
+            table.add_row(name, *(_figure(r["map50"].get(k)) for k in shots))
+    cluster = summary["ssod_cluster"]
+    table.add_row(
+        f"SSOD-Cluster ({cluster['labels_spent']} labels)",
+        *([_figure(cluster["map50"])] * len(shots)),
+    )
+    console.print(table)
+    per = summary["ssod_dist"]["per_category"]
+    if per:
+        k = "k5" if "k5" in per else next(iter(per))
+        categories = list(per[k])
+        table = Table("method", *categories, title=f"AP by category ({k}; SSOD-Cluster)")
+        table.add_row(f"SSOD-Dist {k}", *(_figure(per[k][c]) for c in categories))
+        table.add_row(
+            "SSOD-Cluster", *(_figure(cluster["per_category"].get(c)) for c in categories)
+        )
+        console.print(table)
+
+
+@app.command("detect")
+def detect_command(
+    model: Annotated[Path, typer.Argument(help="A detector file (fewshot/detector_*.pt).")],
+    sequence: Annotated[Path, typer.Argument(help="A sequence folder (AVD or TUM).")],
+    out: Annotated[Path, typer.Option("--out", help="Folder for detections.json and frames.")],
+    draw: Annotated[
+        bool, typer.Option("--draw", help="Also draw the detections on the frames.")
+    ] = False,
+    min_score: Annotated[
+        float, typer.Option("--min-score", help="Least score a drawn detection has.")
+    ] = 0.5,
+) -> None:
+    """Apply a detector to every frame of a sequence -> detections.json (COCO results)."""
+    from tools.fewshot_stage import detect
+
+    result = _run_stage(detect, model, sequence, out, _config(), draw=draw, min_score=min_score)
+    _show_figures(f"{escape(str(out))}: detections", result)
+
+
+@app.command("export")
+def export_command(
+    run: Annotated[Path, typer.Argument(help="A run folder with clusters.json.")],
+) -> None:
+    """The object map: each cluster a 3D object (merged where they overlap) -> objects.json,
+    objects/*.ply, object_map.ply."""
+    from tools.objects_stage import object_map
+
+    figures = _run_stage(object_map, run, _config())
+    _show_figures(f"{escape(str(run))}: objects", figures)
+
+
+@app.command("moved")
+def moved_command(
+    run_a: Annotated[Path, typer.Argument(help="The earlier scan's run folder.")],
+    run_b: Annotated[Path, typer.Argument(help="The later scan's run folder.")],
+) -> None:
+    """What moved between two scans: objects matched by embedding and position -> moved.json,
+    moved_map.ply in RUN_B (run `ssod align RUN_A RUN_B` first unless both use GT poses)."""
+    from tools.objects_stage import moved
+
+    figures = moved(run_a, run_b, _config())
+    _show_figures(f"{escape(str(run_b))}: what moved", figures)
+
+
 @app.command("align")
 def align_command(
     run_a: Annotated[Path, typer.Argument(help="The reference run folder (scan A).")],

@@ -165,6 +165,11 @@ class BenchConfig(Section):
     )
     frames: int = Field(300, ge=10, description="Frames of each benchmark world's robot tour.")
     out: Path = Field(Path("bench/results.json"), description="Where the results are written.")
+    embedding_gt: bool = Field(
+        False,
+        description="Also train and score the embedder on annotated boxes (a reference beside"
+        " the geometric proposals; adds one training per capture kind and world).",
+    )
 
 
 class OdometryConfig(Section):
@@ -418,6 +423,95 @@ class DiscoveryConfig(Section):
     seed: int = Field(0, ge=0, description="Seed of the montage's and the t-SNE's sampling.")
 
 
+class FewshotConfig(Section):
+    """Few-shot detection from a training scan's run to a test scan's (``ssod fewshot``)."""
+
+    shots: list[int] = Field(
+        default_factory=lambda: [1, 3, 5, 10],
+        description="k: labelled boxes per instance drawn from the training scan.",
+    )
+    draws: int = Field(
+        3, ge=1, le=100, description="Random draws of the k boxes; mAP is their mean."
+    )
+    untrained_shots: list[int] = Field(
+        default_factory=lambda: [1, 5],
+        description="k of the nearest-neighbour baseline on the untrained embedder.",
+    )
+    supervised: bool = Field(
+        True, description="Train the supervised baseline (the same network, labels, cross-entropy)."
+    )
+    supervised_steps: int = Field(
+        300, ge=1, description="Training steps of the supervised baseline."
+    )
+    supervised_lr: float = Field(1e-3, gt=0, le=1, description="Its Adam learning rate.")
+    supervised_batch: int = Field(
+        64, ge=2, description="Boxes a step: half objects, half background."
+    )
+    head_c: float = Field(
+        1.0, gt=0, description="SSOD-Cluster head: inverse L2 strength of the logistic regression."
+    )
+    background_iou: float = Field(
+        0.3,
+        ge=0,
+        le=1,
+        description="SSOD-Cluster: a proposal outside the named clusters is background when it"
+        " overlaps no named proposal of its frame above this IoU.",
+    )
+    seed: int = Field(0, ge=0, description="Seed of the draws and the supervised training.")
+
+    @model_validator(mode="after")
+    def _positive_shots(self) -> FewshotConfig:
+        if not self.shots or min(self.shots) < 1 or min(self.untrained_shots or [1]) < 1:
+            raise ValueError("shots and untrained_shots must be non-empty lists of k >= 1")
+        return self
+
+
+class ObjectMapConfig(Section):
+    """Clusters as 3D objects in the map (``ssod export``) and what moved (``ssod moved``)."""
+
+    poses: Literal["run", "gt"] = Field(
+        "run",
+        description="Poses the points are placed by: the run's (trajectory.tum, else the"
+        " sequence's) or the sequence's ground truth.",
+    )
+    depth_width: int = Field(
+        320, ge=16, le=4096, description="Depth is downscaled to this width for object points (px)."
+    )
+    foreground_m: float = Field(
+        0.15,
+        gt=0,
+        description="A box's points are those within this depth behind its nearest tenth (m).",
+    )
+    voxel_m: float = Field(0.005, gt=0, description="Voxel of the object clouds (m).")
+    outlier_neighbours: int = Field(20, ge=1, description="Statistical outlier filter: neighbours.")
+    outlier_std_ratio: float = Field(
+        2.0, gt=0, description="Statistical outlier filter: spread (standard deviations) kept."
+    )
+    component_eps_m: float = Field(
+        0.03, gt=0, description="DBSCAN radius of the largest-component step (m)."
+    )
+    component_min_points: int = Field(10, ge=1, description="DBSCAN's least points of a core.")
+    min_points: int = Field(30, ge=4, description="Objects with fewer cleaned points are dropped.")
+    max_extent_m: float = Field(
+        0.6, gt=0, description="Objects with a longer side are dropped (not household objects, m)."
+    )
+    merge_overlap: float = Field(
+        0.5,
+        gt=0,
+        le=1,
+        description="Objects merge when their boxes share this much of the smaller box's volume.",
+    )
+    moved_max_embedding_distance: float = Field(
+        0.8, gt=0, le=2, description="ssod moved: farthest mean embeddings of one object's views."
+    )
+    moved_stay_radius_m: float = Field(
+        0.1, gt=0, description="ssod moved: an object that moved less than this stayed (m)."
+    )
+    moved_position_weight: float = Field(
+        0.25, ge=0, description="ssod moved: weight of position (per metre, up to 1 m) in matching."
+    )
+
+
 class SsodConfig(Section):
     """Everything ssod can be told; ``ssod config`` prints it resolved."""
 
@@ -425,6 +519,8 @@ class SsodConfig(Section):
     mapping: MappingConfig = Field(default_factory=MappingConfig)
     perception: PerceptionConfig = Field(default_factory=PerceptionConfig)
     discovery: DiscoveryConfig = Field(default_factory=DiscoveryConfig)
+    fewshot: FewshotConfig = Field(default_factory=FewshotConfig)
+    objects: ObjectMapConfig = Field(default_factory=ObjectMapConfig)
     synth: SynthConfig = Field(default_factory=SynthConfig)
     bench: BenchConfig = Field(default_factory=BenchConfig)
 

@@ -8,7 +8,9 @@ mean-shift and writes, atomically:
 - ``cluster_montage.png``: one row of crops per cluster (the largest clusters first);
 - with annotations, ``discovery_pr.png`` (precision/recall over the sweep's bandwidths) and
   ``tsne.png`` (a 2-D t-SNE of the embeddings coloured by ground-truth instance);
-- metrics ``discovery.*``: ``precision``, ``recall``, ``clusters``, ``bandwidth``,
+- metrics ``discovery.*``: ``precision``, ``recall`` and ``instances`` over the instances with
+  at least ``min_members`` proposals (the ones a kept cluster can hold), the same over every
+  instance (``*_all_instances``, the paper's average), ``clusters``, ``bandwidth``,
   ``clustered`` (proposals in a kept cluster), ``seconds``, and ``sweep``.
 """
 
@@ -71,14 +73,19 @@ def discover(
     }
     annotated = table.gt_instance != NO_ANNOTATIONS
     if annotated.any():
-        scores = discovery_scores(labels[annotated], table.gt_instance[annotated])
+        gt = table.gt_instance[annotated]
+        scores = discovery_scores(labels[annotated], gt, cfg.min_members)
         metrics.update({k: scores[k] for k in ("precision", "recall", "instances")})
+        every = discovery_scores(labels[annotated], gt)
+        metrics.update(
+            {f"{k}_all_instances": every[k] for k in ("precision", "recall", "instances")}
+        )
         sweep = []
         for n, b in enumerate(cfg.sweep):
             if progress:
                 progress("bandwidth sweep", n, len(cfg.sweep))
             swept = cluster_labels(vectors, b, cfg, chosen) if b != bandwidth else labels
-            s = discovery_scores(swept[annotated], table.gt_instance[annotated])
+            s = discovery_scores(swept[annotated], gt, cfg.min_members)
             sweep.append(
                 {"bandwidth": b, "precision": s["precision"], "recall": s["recall"],
                  "clusters": int(swept.max() + 1) if len(swept) else 0}
@@ -110,6 +117,24 @@ def read_embeddings(path: Path, proposals: int) -> np.ndarray:
     if not np.isfinite(vectors).all():
         raise InputError(path, "holds values that are not finite")
     return vectors.astype(np.float32, copy=False)
+
+
+def read_cluster_labels(path: Path, proposals: int) -> np.ndarray:
+    """(N,) the cluster of each proposal in a ``clusters.json`` (-1: none), or a clear error."""
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(path, "no clusters: run `ssod discover` on this run folder first")
+    try:
+        document = json.loads(path.read_text())
+        labels = np.full(proposals, -1, np.int64)
+        for cluster in document["clusters"]:
+            ids = np.array([m["proposal"] for m in cluster["members"]], np.int64)
+            if len(ids) and (ids.min() < 0 or ids.max() >= proposals):
+                raise ValueError(f"a member lies outside the {proposals} proposals")
+            labels[ids] = int(cluster["id"])
+    except (json.JSONDecodeError, KeyError, TypeError, ValueError) as err:
+        raise InputError(path, f"not a clusters.json written by ssod discover ({err})") from None
+    return labels
 
 
 def cluster_labels(

@@ -162,6 +162,27 @@ def propose(run: Path, config: SsodConfig, progress: Progress | None = None) -> 
     seq = run_sequence(run, config)
     write_config(run, config)
     source = proposal_source(config.perception)
+    table, (hit, counted, seconds) = proposal_table(seq, source, progress)
+    table.write(run / PROPOSALS)
+    counts = np.bincount(table.frame, minlength=len(seq))
+    metrics = {
+        "source": source.name,
+        "proposals": len(table),
+        "per_frame_mean": float(counts.mean()) if len(seq) else 0.0,
+        "per_frame_max": int(counts.max()) if len(seq) else 0,
+        "recall_iou50": hit / counted if counted else None,
+        "gt_boxes": counted,
+        "fps": len(seq) / seconds if seconds else None,
+    }
+    merge_metrics(run, proposals=metrics)
+    return metrics
+
+
+def proposal_table(
+    seq: Sequence, source: ProposalSource, progress: Progress | None = None
+) -> tuple[ProposalTable, tuple[int, int, float]]:
+    """(the proposals of every frame, (annotated boxes a proposal covers, annotated boxes
+    counted, seconds spent proposing))."""
     rows = {k: [] for k in ("frame", "name", "boxes", "score", "gt")}
     hit = counted = 0
     seconds = 0.0
@@ -182,27 +203,18 @@ def propose(run: Path, config: SsodConfig, progress: Progress | None = None) -> 
             rows["gt"].append(np.full(len(proposals), NO_ANNOTATIONS))
         if progress:
             progress("propose", i + 1, len(seq))
+    empty = [np.zeros(0, np.int64)]
     table = ProposalTable(
-        frame=np.concatenate(rows["frame"]).astype(np.int64),
+        frame=np.concatenate(rows["frame"] or empty).astype(np.int64),
         name=np.array(rows["name"], dtype=object),
-        boxes_xyxy_px=np.concatenate(rows["boxes"]).reshape(-1, 4),
-        score=np.concatenate(rows["score"]),
-        gt_instance=np.concatenate(rows["gt"]).astype(np.int64),
+        boxes_xyxy_px=np.concatenate(rows["boxes"] or [np.zeros((0, 4), np.float32)]).reshape(
+            -1, 4
+        ),
+        score=np.concatenate(rows["score"] or [np.zeros(0, np.float32)]),
+        gt_instance=np.concatenate(rows["gt"] or empty).astype(np.int64),
         frames=len(seq),
     )
-    table.write(run / PROPOSALS)
-    counts = np.bincount(table.frame, minlength=len(seq))
-    metrics = {
-        "source": source.name,
-        "proposals": len(table),
-        "per_frame_mean": float(counts.mean()) if len(seq) else 0.0,
-        "per_frame_max": int(counts.max()) if len(seq) else 0,
-        "recall_iou50": hit / counted if counted else None,
-        "gt_boxes": counted,
-        "fps": len(seq) / seconds if seconds else None,
-    }
-    merge_metrics(run, proposals=metrics)
-    return metrics
+    return table, (hit, counted, seconds)
 
 
 # ---- associate ----
@@ -547,7 +559,7 @@ def embed(
     if progress:
         progress("embed", 0, 1)
     inputs = model_inputs(model, seq, table, cfg)
-    vectors = _embed_table(model, inputs, table, device)
+    vectors = embed_table(model, inputs, table, device)
     imageio.atomic_write_bytes(run / EMBEDDINGS, _npy(vectors))
     if progress:
         progress("embed", 1, 1)
@@ -556,10 +568,10 @@ def embed(
         gallery_seq = run_sequence(gallery, config)
         gallery_table = ProposalTable.read(Path(gallery) / PROPOSALS, len(gallery_seq))
         gallery_inputs = model_inputs(model, gallery_seq, gallery_table, cfg)
-        gallery_vectors = _embed_table(model, gallery_inputs, gallery_table, device)
+        gallery_vectors = embed_table(model, gallery_inputs, gallery_table, device)
         untrained = initial_embedder(cfg)
-        untrained_vectors = _embed_table(untrained, inputs, table, device)
-        untrained_gallery = _embed_table(untrained, gallery_inputs, gallery_table, device)
+        untrained_vectors = embed_table(untrained, inputs, table, device)
+        untrained_gallery = embed_table(untrained, gallery_inputs, gallery_table, device)
         mine, theirs = table.gt_instance, gallery_table.gt_instance
         for suffix, only in (("", True), ("_all_queries", False)):
             metrics[f"retrieval_r1{suffix}"] = retrieval_r1(
@@ -576,7 +588,7 @@ def embed(
     return metrics
 
 
-def _embed_table(model: Embedder, inputs: Inputs, table: ProposalTable, device) -> np.ndarray:
+def embed_table(model: Embedder, inputs: Inputs, table: ProposalTable, device) -> np.ndarray:
     """(N, dim) embeddings of the table's proposals from ``model_inputs``' inputs."""
     if len(table) == 0:
         return np.zeros((0, model.dim), np.float32)

@@ -24,3 +24,14 @@ def test_an_instance_in_no_cluster_scores_zero_and_no_instances_score_none():
     s = discovery_scores(np.array([-1, -1, 0]), np.array([3, 3, 0]))
     assert s["per_instance"][3] == {"cluster": None, "precision": 0.0, "recall": 0.0}
     assert discovery_scores(np.array([0, 0]), np.array([0, 0]))["precision"] is None
+
+
+def test_instances_with_too_few_proposals_can_be_left_out():
+    labels = np.array([0, 0, 0, 1, -1, 0])
+    gt = np.array([1, 1, 1, 2, 3, 0])
+    every = discovery_scores(labels, gt)
+    assert every["instances"] == 3
+    # Instance 2 (one proposal) and 3 (one, unclustered) cannot fill a cluster of two.
+    found = discovery_scores(labels, gt, min_proposals=2)
+    assert found["instances"] == 1 and set(found["per_instance"]) == {1}
+    assert found["precision"] == 0.75 and found["recall"] == 1.0

@@ -6,48 +6,6 @@ import json
 
 import numpy as np
 import pytest
-from rich.console import Console
-
-from tools import cli
-
-
-@pytest.fixture(scope="module")
-def quick_config(tmp_path_factory):
-    path = tmp_path_factory.mktemp("cfg") / "quick.yaml"
-    path.write_text(
-        "perception:\n"
-        "  embedding: {steps: 6, checkpoint_every: 3, min_crops: 8, frames_per_step: 4,"
-        " crop_px: 32, width: 8}\n"
-    )
-    return path
-
-
-@pytest.fixture(scope="module")
-def scans(perception_world, tmp_path_factory, quick_config):
-    """Both scans mapped with their poses and carried through every perception stage."""
-    runs = tmp_path_factory.mktemp("runs")
-    with pytest.MonkeyPatch.context() as mp:
-        mp.setattr(cli, "console", Console(force_terminal=False, width=200))
-        for scan in ("1", "2"):
-            out = runs / f"g{scan}"
-            for args in (
-                ("map", perception_world / f"grid_{scan}", "--out", out, "--poses", "gt"),
-                ("propose", out),
-                ("associate", out),
-            ):
-                with pytest.raises(SystemExit) as exited:
-                    cli.main([str(a) for a in args])
-                assert exited.value.code == 0, args
-        for args in (
-            ("-c", quick_config, "train", runs / "g1"),
-            ("-c", quick_config, "embed", runs / "g1"),
-            ("-c", quick_config, "embed", runs / "g2", "--model", runs / "g1" / "embedder.pt",
-             "--gallery", runs / "g1"),
-        ):  # fmt: skip
-            with pytest.raises(SystemExit) as exited:
-                cli.main([str(a) for a in args])
-            assert exited.value.code == 0, args
-    return runs
 
 
 def test_every_stage_writes_its_files_and_metrics(scans):

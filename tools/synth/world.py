@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from mapping import imageio
+from mapping.annotations import INSTANCE_BOXES
 from mapping.camera import CameraModel
 from mapping.errors import InputError
 from mapping.frame import Intrinsics
@@ -28,6 +29,7 @@ from tools.synth.capture import Capture, FloorMap, grid_scan, trajectory
 from tools.synth.house import WALL_H, House, build_house
 from tools.synth.noise import ColourNoise, DepthNoise
 from tools.synth.objects import (
+    SHAPES,
     ObjectInstance,
     Placement,
     make_instances,
@@ -243,6 +245,24 @@ def _write_world_files(root: Path, world: World, summary: WorldSummary) -> None:
         "config": world.cfg.model_dump(mode="json"),
     }
     imageio.atomic_write_text(root / "world.json", json.dumps(record, indent=1, default=float))
+    for scene in summary.scenes:
+        boxes = instance_boxes(world.instances, world.placements[scene.scan])
+        imageio.atomic_write_text(root / scene.name / INSTANCE_BOXES, json.dumps(boxes, indent=1))
+
+
+def instance_boxes(instances, placed: dict[int, Placement]) -> dict:
+    """``instance_boxes.json``'s document: each instance's 3D box where ``placed`` stands it."""
+    out = {}
+    for inst in instances:
+        p = placed[inst.instance_id]
+        parts, _ = SHAPES[inst.category]
+        size = [max(s[0] for _, s, _, _ in parts), max(s[1] for _, s, _, _ in parts)]
+        out[str(inst.instance_id)] = {
+            "centre_m": [p.x, p.y, p.z + inst.height_m / 2],
+            "size_m": [*size, inst.height_m],
+            "yaw_rad": p.yaw_rad,
+        }
+    return {"frame": "world", "instances": out}
 
 
 def load_summary(out: Path, cfg: SynthConfig) -> WorldSummary | None:

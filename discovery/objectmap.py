@@ -1,0 +1,137 @@
+"""Discovered objects placed in the map: cleaned 3D points, boxes, merging, centroid error.
+
+A cluster's members are views of (mostly) one object; their foreground depth points moved to
+the world by their frames' poses are that object's points. Stray points (a background pixel at
+a box's edge, a view with a poor pose) are removed by Open3D's statistical outlier filter and by
+keeping the largest DBSCAN component. Instances split across clusters (the paper saw it) meet
+again in the map: objects whose boxes overlap are merged.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass(frozen=True, eq=False)
+class Geometry:
+    """An object's shape in the world: ``points_m`` (N,3) kept points, ``centroid_m`` (3,),
+    axis-aligned box ``aabb_min_m``/``aabb_max_m`` (3,), oriented box ``obb_centre_m`` (3,),
+    ``obb_extent_m`` (3,) full side lengths and ``obb_R`` (3,3) its axes as columns."""
+
+    points_m: np.ndarray
+    centroid_m: np.ndarray
+    aabb_min_m: np.ndarray
+    aabb_max_m: np.ndarray
+    obb_centre_m: np.ndarray
+    obb_extent_m: np.ndarray
+    obb_R: np.ndarray
+
+    @property
+    def volume_m3(self) -> float:
+        return float(np.prod(np.maximum(self.aabb_max_m - self.aabb_min_m, 1e-4)))
+
+
+def cleaned(
+    points_m: np.ndarray,
+    voxel_m: float = 0.005,
+    neighbours: int = 20,
+    std_ratio: float = 2.0,
+    eps_m: float = 0.03,
+    min_points: int = 10,
+) -> np.ndarray:
+    """The points of ``points_m`` (N,3) that survive a voxel grid, the statistical outlier
+    filter and the largest DBSCAN component: (M,3)."""
+    import open3d as o3d
+
+    if len(points_m) < min_points:
+        return np.zeros((0, 3))
+    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(points_m, np.float64)))
+    cloud = cloud.voxel_down_sample(voxel_m)
+    if len(cloud.points) > neighbours:
+        cloud, _ = cloud.remove_statistical_outlier(neighbours, std_ratio)
+    labels = np.asarray(cloud.cluster_dbscan(eps_m, min_points))
+    if len(labels) == 0 or labels.max() < 0:
+        return np.zeros((0, 3))
+    largest = np.bincount(labels[labels >= 0]).argmax()
+    return np.asarray(cloud.points)[labels == largest]
+
+
+def geometry_of(points_m: np.ndarray) -> Geometry | None:
+    """The boxes and centroid of points (N,3), None for fewer than 4."""
+    import open3d as o3d
+
+    if len(points_m) < 4:
+        return None
+    points_m = np.asarray(points_m, np.float64)
+    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points_m))
+    try:
+        obb = cloud.get_minimal_oriented_bounding_box()
+    except RuntimeError:  # degenerate (flat or collinear) points: the axis-aligned box instead
+        obb = cloud.get_axis_aligned_bounding_box().get_oriented_bounding_box()
+    return Geometry(
+        points_m=points_m,
+        centroid_m=points_m.mean(axis=0),
+        aabb_min_m=points_m.min(axis=0),
+        aabb_max_m=points_m.max(axis=0),
+        obb_centre_m=np.asarray(obb.center),
+        obb_extent_m=np.asarray(obb.extent),
+        obb_R=np.asarray(obb.R),
+    )
+
+
+def overlap(a: Geometry, b: Geometry) -> float:
+    """Shared volume of the two axis-aligned boxes over the smaller box's volume (0..1)."""
+    side = np.minimum(a.aabb_max_m, b.aabb_max_m) - np.maximum(a.aabb_min_m, b.aabb_min_m)
+    shared = float(np.prod(np.clip(side, 0, None)))
+    return shared / min(a.volume_m3, b.volume_m3)
+
+
+def merged_groups(shapes: list[Geometry], min_overlap: float) -> list[list[int]]:
+    """Groups of indices of ``shapes`` joined where two overlap by at least ``min_overlap``
+    (transitively), each group sorted, groups ordered by their first index."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    n = len(shapes)
+    rows, cols = [], []
+    for i in range(n):
+        for j in range(i + 1, n):
+            if overlap(shapes[i], shapes[j]) >= min_overlap:
+                rows.append(i)
+                cols.append(j)
+    graph = coo_matrix((np.ones(len(rows)), (rows, cols)), shape=(n, n))
+    _, component = connected_components(graph, directed=False)
+    groups: dict[int, list[int]] = {}
+    for i, c in enumerate(component):
+        groups.setdefault(int(c), []).append(i)
+    return sorted(groups.values(), key=lambda g: g[0])
+
+
+def nearest_centroid_errors(
+    centroids_m: np.ndarray, truth_m: dict[int, np.ndarray]
+) -> dict[int, tuple[int, float]]:
+    """For each true centre (instance id -> (3,)), (index of the nearest centroid, distance m);
+    {} when there are no centroids."""
+    centroids_m = np.asarray(centroids_m, np.float64).reshape(-1, 3)
+    if len(centroids_m) == 0:
+        return {}
+    out = {}
+    for instance, centre in truth_m.items():
+        d = np.linalg.norm(centroids_m - np.asarray(centre, np.float64), axis=1)
+        out[int(instance)] = (int(np.argmin(d)), float(d.min()))
+    return out
+
+
+def rigid_alignment(source_m: np.ndarray, target_m: np.ndarray) -> np.ndarray:
+    """4x4 rigid transform best mapping points ``source_m`` (N,3) onto ``target_m`` (N,3) in
+    least squares (Umeyama, no scale; evo's implementation)."""
+    from evo.core.geometry import umeyama_alignment
+
+    R, t, _ = umeyama_alignment(
+        np.asarray(source_m, np.float64).T, np.asarray(target_m, np.float64).T, False
+    )
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = R, t
+    return T

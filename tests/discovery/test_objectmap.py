@@ -1,0 +1,76 @@
+"""Object geometry from fused views: cleaning, boxes, merging, centroid errors, alignment."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from discovery.objectmap import (
+    cleaned,
+    geometry_of,
+    merged_groups,
+    nearest_centroid_errors,
+    overlap,
+    rigid_alignment,
+)
+from mapping.geometry import make_T, transform_points
+
+
+def _cube(rng, centre, side=0.1, n=3000):
+    return rng.uniform(-side / 2, side / 2, (n, 3)) + np.asarray(centre)
+
+
+def test_cleaning_keeps_the_object_and_drops_strays_and_a_smaller_blob():
+    rng = np.random.default_rng(0)
+    cube = _cube(rng, [1.0, 2.0, 0.5])
+    strays = rng.uniform(-2, 2, (40, 3)) + [1.0, 2.0, 0.5]
+    blob = _cube(rng, [1.5, 2.0, 0.5], side=0.03, n=300)  # a background piece at a box edge
+    kept = cleaned(np.vstack([cube, strays, blob]))
+    assert len(kept) > 100
+    assert np.abs(kept - [1.0, 2.0, 0.5]).max() < 0.06
+    assert cleaned(cube[:5]).shape == (0, 3)
+
+
+def test_geometry_of_a_box_recovers_centre_and_sides():
+    rng = np.random.default_rng(1)
+    angle = 0.5
+    R = np.array([[np.cos(angle), -np.sin(angle), 0], [np.sin(angle), np.cos(angle), 0], [0, 0, 1]])
+    local = rng.uniform([-0.1, -0.03, -0.15], [0.1, 0.03, 0.15], (4000, 3))
+    g = geometry_of(local @ R.T + [2.0, 1.0, 0.8])
+    np.testing.assert_allclose(g.centroid_m, [2.0, 1.0, 0.8], atol=0.005)
+    np.testing.assert_allclose(np.sort(g.obb_extent_m), [0.06, 0.2, 0.3], atol=0.01)
+    assert (g.aabb_min_m <= g.centroid_m).all() and (g.centroid_m <= g.aabb_max_m).all()
+    assert geometry_of(np.zeros((3, 3))) is None
+
+
+def test_overlapping_objects_merge_transitively_and_apart_ones_do_not():
+    rng = np.random.default_rng(2)
+    a = geometry_of(_cube(rng, [0, 0, 0]))
+    b = geometry_of(_cube(rng, [0.02, 0, 0]))  # the same object seen from another cluster
+    c = geometry_of(_cube(rng, [0.06, 0, 0]))  # overlaps b enough, a less
+    far = geometry_of(_cube(rng, [1, 1, 0]))
+    assert overlap(a, b) > 0.7 and overlap(a, far) == 0.0
+    assert merged_groups([a, far, b], 0.5) == [[0, 2], [1]]
+    assert merged_groups([a, b, c, far], 0.5) == [[0, 1, 2], [3]]
+    assert merged_groups([a, far], 0.5) == [[0], [1]]
+
+
+def test_nearest_centroid_errors():
+    centroids = np.array([[0, 0, 0], [1, 0, 0]], float)
+    errors = nearest_centroid_errors(centroids, {5: np.array([0.9, 0.1, 0]), 6: np.zeros(3)})
+    assert errors[5][0] == 1 and errors[5][1] == pytest.approx(np.hypot(0.1, 0.1))
+    assert errors[6] == (0, 0.0)
+    assert nearest_centroid_errors(np.zeros((0, 3)), {1: np.zeros(3)}) == {}
+
+
+def test_rigid_alignment_recovers_a_perturbed_transform():
+    rng = np.random.default_rng(3)
+    truth = rng.uniform(-3, 3, (50, 3))
+    angle = 0.3
+    R = np.array([[np.cos(angle), -np.sin(angle), 0], [np.sin(angle), np.cos(angle), 0], [0, 0, 1]])
+    T_true = make_T(R, [0.5, -1.0, 0.2])
+    estimate = transform_points(np.linalg.inv(T_true), truth) + rng.normal(
+        scale=0.002, size=truth.shape
+    )
+    T = rigid_alignment(estimate, truth)
+    np.testing.assert_allclose(T, T_true, atol=0.01)

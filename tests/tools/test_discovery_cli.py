@@ -1,0 +1,165 @@
+"""The discovery stages on run folders: discover, fewshot, detect, label, export, moved."""
+
+from __future__ import annotations
+
+import io
+import json
+import shutil
+
+import numpy as np
+import pytest
+import yaml
+
+from tools.objects_stage import OBJECTS_SCHEMA
+
+QUICK = (
+    # Six training steps leave the embeddings close together: a small bandwidth parts them.
+    "discovery: {min_members: 2, sweep: [0.02], tsne_points: 0, bandwidth: 0.02}\n"
+    "fewshot: {shots: [1, 2], draws: 2, untrained_shots: [1], supervised_steps: 3,"
+    " supervised_batch: 8}\n"
+    "objects: {min_points: 4, max_extent_m: 10.0}\n"
+)
+
+
+@pytest.fixture(scope="module")
+def discovered(scans, tmp_path_factory, ssod_module):
+    """Copies of both scans' runs, clustered, with the few-shot evaluation and object maps."""
+    root = tmp_path_factory.mktemp("discovery")
+    cfg = root / "quick.yaml"
+    cfg.write_text(QUICK)
+    for name in ("g1", "g2"):
+        shutil.copytree(scans / name, root / name)
+        assert ssod_module("-c", cfg, "discover", root / name)[0] == 0
+    code, out, err = ssod_module("-c", cfg, "fewshot", root / "g1", root / "g2")
+    assert code == 0, err
+    for name in ("g1", "g2"):
+        code, _, err = ssod_module("-c", cfg, "export", root / name)
+        assert code == 0, err
+    return root, cfg, out
+
+
+@pytest.fixture(scope="module")
+def ssod_module():
+    from tools import cli
+
+    def run(*args):
+        with pytest.raises(SystemExit) as exited:
+            cli.main([str(a) for a in args])
+        return exited.value.code, "", ""
+
+    return run
+
+
+def test_fewshot_writes_coco_files_detectors_and_every_metric(discovered):
+    root, _, _ = discovered
+    out = root / "g2" / "fewshot"
+    gt = json.loads((out / "coco_gt.json").read_text())
+    assert gt["categories"] and gt["annotations"] and gt["images"]
+    for name in ("ssod_dist_k1_d0", "ssod_dist_k2_d1", "untrained_k1_d0", "supervised_k2_d0",
+                 "ssod_cluster"):  # fmt: skip
+        found = json.loads((out / "detections" / f"{name}.json").read_text())
+        assert found and {"image_id", "category_id", "bbox", "score"} <= set(found[0]), name
+    for name in ("detector_dist.pt", "detector_cluster.pt", "fewshot_map.png"):
+        assert (out / name).stat().st_size > 0, name
+    m = json.loads((root / "g2" / "metrics.json").read_text())
+    for k in ("k1", "k2"):
+        assert 0.0 <= m["ssod_dist"]["map50"][k] <= 1.0
+        assert 0.0 <= m["baseline"]["supervised"]["map50"][k] <= 1.0
+    assert list(m["baseline"]["untrained"]["map50"]) == ["k1"]
+    assert set(m["ssod_dist"]["per_category"]["k1"]) == {"can", "bottle", "box", "soap", "other"}
+    c = m["ssod_cluster"]
+    assert c["labels"] == "oracle" and c["labels_spent"] >= c["named"] >= 1
+    assert 0.0 <= c["map50"] <= 1.0
+
+
+def test_detect_applies_a_detector_to_a_sequence(ssod, discovered, perception_world, tmp_path):
+    root, cfg, _ = discovered
+    model = root / "g2" / "fewshot" / "detector_dist.pt"
+    out = tmp_path / "det"
+    code, stdout, err = ssod("-c", cfg, "detect", model, perception_world / "grid_2", "--out", out,
+                             "--draw", "--min-score", "0")  # fmt: skip
+    assert code == 0, err
+    found = json.loads((out / "detections.json").read_text())
+    images = json.loads((out / "images.json").read_text())
+    assert found and {d["image_id"] for d in found} <= {i["id"] for i in images}
+    assert len(list((out / "frames").glob("*.jpg"))) == len(images)
+    assert "map50" in stdout
+    code, _, err = ssod("detect", root / "g1" / "embedder.pt", perception_world / "grid_2",
+                        "--out", tmp_path / "bad")  # fmt: skip
+    assert code == 2 and "not a detector" in err
+
+
+def test_label_names_clusters_through_its_prompts(ssod, discovered, monkeypatch, tmp_path):
+    root, cfg, _ = discovered
+    run = tmp_path / "g1"
+    shutil.copytree(root / "g1", run)
+    clusters = json.loads((run / "clusters.json").read_text())["clusters"]
+    assert len(clusters) >= 3
+    monkeypatch.setattr("sys.stdin", io.StringIO("mug\n\nq\n"))
+    code, stdout, err = ssod("-c", cfg, "label", run)
+    assert code == 0, err
+    first, second = clusters[0]["id"], clusters[1]["id"]
+    labels = yaml.safe_load((run / "labels.yaml").read_text())
+    assert labels == {"clusters": {first: "mug"}, "skipped": [second]}
+    assert (run / "label_views" / f"cluster_{first:04d}.png").stat().st_size > 0
+    # A rerun goes on from the first cluster not answered yet.
+    monkeypatch.setattr("sys.stdin", io.StringIO("cup\n"))
+    assert ssod("-c", cfg, "label", run, "--limit", "3")[0] == 0
+    labels = yaml.safe_load((run / "labels.yaml").read_text())
+    assert labels["clusters"] == {first: "mug", clusters[2]["id"]: "cup"}
+    # SSOD-Cluster takes the names from the file: unknown names are classes never scored.
+    test = tmp_path / "g2"
+    shutil.copytree(root / "g2", test)
+    assert ssod("-c", cfg, "fewshot", run, test)[0] == 0
+    c = json.loads((test / "metrics.json").read_text())["ssod_cluster"]
+    assert c["labels"].endswith("labels.yaml") and c["named"] == 2 and c["labels_spent"] == 3
+
+
+def test_objects_json_follows_its_schema_and_the_files_exist(discovered):
+    import jsonschema
+
+    root, _, _ = discovered
+    run = root / "g1"
+    document = json.loads((run / "objects.json").read_text())
+    jsonschema.validate(document, OBJECTS_SCHEMA)
+    assert document["objects"] and document["poses"] == "gt"
+    for o in document["objects"]:
+        assert (run / o["ply"]).stat().st_size > 0
+        assert np.all(np.array(o["aabb_min_m"]) <= np.array(o["centroid_m"]))
+        assert o["views"] <= o["members"]
+    assert (run / "object_map.ply").stat().st_size > 0
+    m = json.loads((run / "metrics.json").read_text())["objects"]
+    assert m["count"] == len(document["objects"]) and m["merged"] >= 0
+    for stage in ("discovery_before_merge", "discovery_after_merge"):
+        assert 0.0 <= m[stage]["precision"] <= 1.0
+    assert m["centroid_err_m_median"] >= 0.0  # the world's instance_boxes.json is the truth
+
+
+def test_moved_matches_the_two_object_maps(ssod, discovered):
+    root, cfg, _ = discovered
+    code, stdout, err = ssod("-c", cfg, "moved", root / "g1", root / "g2")
+    assert code == 0, err
+    record = json.loads((root / "g2" / "moved.json").read_text())
+    statuses = {c["status"] for c in record["changes"]}
+    assert statuses <= {"stayed", "moved", "missing", "new"}
+    a = json.loads((root / "g1" / "objects.json").read_text())["objects"]
+    assert sum(c["object_a"] is not None for c in record["changes"]) == len(a)
+    assert np.allclose(record["T_A_B"], np.eye(4))  # both runs on ground-truth poses
+    assert (root / "g2" / "moved_map.ply").stat().st_size > 0
+    m = json.loads((root / "g2" / "metrics.json").read_text())["moved"]
+    assert sum(m[s] for s in ("stayed", "moved", "missing")) == len(a)
+
+
+def test_stages_say_what_to_run_first(ssod, scans, tmp_path):
+    run = tmp_path / "g1"
+    shutil.copytree(scans / "g1", run)
+    code, _, err = ssod("export", run)
+    assert code == 2 and "clusters.json" in err and "ssod discover" in err
+    code, _, err = ssod("label", run)
+    assert code == 2 and "ssod discover" in err
+    (run / "embedder.pt").unlink()
+    code, _, err = ssod("fewshot", run, scans / "g2")
+    assert code == 2 and "embedder.pt" in err
+    code, _, err = ssod("moved", run, scans / "g2")
+    assert code == 2 and "objects.json" in err
+    assert not (run / "fewshot").exists() and not (run / "objects.json").exists()

@@ -1,0 +1,443 @@
+"""The object map of a run folder (``ssod export``) and what moved between two (``ssod moved``).
+
+``object_map`` turns each cluster of ``clusters.json`` into a 3D object: its members'
+foreground depth points moved to the map frame by the run's poses, cleaned, merged with the
+objects of other clusters that occupy the same place. It writes ``objects.json`` (schema in
+``OBJECTS_SCHEMA`` and the README), ``objects/object_NNNN.ply`` and ``.png`` (the points and a
+representative crop of each object) and ``object_map.ply`` (the fused map, objects coloured).
+With annotations, discovery precision/recall before and after the merge; with the scene's
+``instance_boxes.json``, each instance's nearest object and its centroid error, estimated
+trajectories first aligned to ground truth as for ATE.
+
+``moved(RUN_A, RUN_B)`` matches the two runs' objects (B's brought into A's frame by
+``ssod align``'s ``T_A_B``) and writes ``moved.json`` and ``moved_map.ply`` into RUN_B.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+
+from discovery.evaluation import discovery_scores
+from discovery.moved import changes, moved_scores
+from discovery.objectmap import (
+    Geometry,
+    cleaned,
+    geometry_of,
+    merged_groups,
+    nearest_centroid_errors,
+    rigid_alignment,
+)
+from mapping import imageio
+from mapping.annotations import read_instance_boxes
+from mapping.errors import InputError
+from mapping.geometry import transform_points
+from mapping.sequence import Sequence
+from perception.association import BoxPoints, DepthView
+from perception.table import EMBEDDINGS, PROPOSALS, ProposalTable
+from tools.config import ObjectMapConfig, SsodConfig
+from tools.discovery_stage import CLUSTERS, read_cluster_labels, read_embeddings
+from tools.labelling import LABELS, read_labels
+from tools.perception_stage import run_poses
+from tools.runs import merge_metrics, run_sequence, write_config
+
+Progress = Callable[..., None]
+OBJECTS = "objects.json"
+MOVED = "moved.json"
+PALETTE = np.array(
+    [[230, 25, 75], [60, 180, 75], [255, 225, 25], [0, 130, 200], [245, 130, 48],
+     [145, 30, 180], [70, 240, 240], [240, 50, 230], [210, 245, 60], [250, 190, 212],
+     [0, 128, 128], [220, 190, 255], [170, 110, 40], [128, 0, 0], [170, 255, 195],
+     [128, 128, 0], [255, 215, 180], [0, 0, 128]], np.uint8,
+)  # fmt: skip
+
+_VEC3 = {"type": "array", "items": {"type": "number"}, "minItems": 3, "maxItems": 3}
+OBJECTS_SCHEMA = {
+    "$schema": "https://json-schema.org/draft/2020-12/schema",
+    "type": "object",
+    "required": ["frame", "poses", "sequence", "objects"],
+    "properties": {
+        "frame": {"const": "map"},
+        "poses": {"type": "string"},
+        "sequence": {"type": "string"},
+        "objects": {
+            "type": "array",
+            "items": {
+                "type": "object",
+                "required": ["id", "clusters", "label", "centroid_m", "aabb_min_m", "aabb_max_m",
+                             "obb", "views", "first_frame", "last_frame", "members", "points",
+                             "ply", "crop", "embedding", "gt_instance"],
+                "properties": {
+                    "id": {"type": "integer", "minimum": 0},
+                    "clusters": {"type": "array", "items": {"type": "integer"}, "minItems": 1},
+                    "label": {"type": ["string", "null"]},
+                    "centroid_m": _VEC3,
+                    "aabb_min_m": _VEC3,
+                    "aabb_max_m": _VEC3,
+                    "obb": {
+                        "type": "object",
+                        "required": ["centre_m", "extent_m", "R"],
+                        "properties": {
+                            "centre_m": _VEC3,
+                            "extent_m": _VEC3,
+                            "R": {"type": "array", "items": _VEC3, "minItems": 3, "maxItems": 3},
+                        },
+                    },
+                    "views": {"type": "integer", "minimum": 1},
+                    "first_frame": {"type": "string"},
+                    "last_frame": {"type": "string"},
+                    "members": {"type": "integer", "minimum": 1},
+                    "points": {"type": "integer", "minimum": 4},
+                    "ply": {"type": "string"},
+                    "crop": {"type": ["string", "null"]},
+                    "embedding": {"type": "array", "items": {"type": "number"}},
+                    "gt_instance": {"type": ["integer", "null"]},
+                },
+            },
+        },
+    },
+}  # fmt: skip
+
+
+def object_map(run: Path, config: SsodConfig, progress: Progress | None = None) -> dict:
+    """The run's clusters as 3D objects in the map frame; their files and scores."""
+    run = Path(run)
+    cfg = config.objects
+    seq = run_sequence(run, config)
+    table = ProposalTable.read(run / PROPOSALS, len(seq))
+    cluster = read_cluster_labels(run / CLUSTERS, len(table))
+    vectors = read_embeddings(run / EMBEDDINGS, len(table))
+    names = read_labels(run / LABELS)["clusters"] if (run / LABELS).is_file() else {}
+    source, poses = run_poses(run, seq, cfg.poses)
+    write_config(run, config)
+    raw, crops = cluster_points(seq, table, cluster, vectors, poses, cfg, progress)
+    shapes = {c: geometry_of(cleaned(np.concatenate(p), **_cleaning(cfg)))
+              for c, p in raw.items() if p}  # fmt: skip
+    shapes = {
+        c: g for c, g in shapes.items() if g is not None and len(g.points_m) >= cfg.min_points
+    }
+    kept = sorted(shapes)
+    groups = [[kept[i] for i in g] for g in merged_groups([shapes[c] for c in kept],
+                                                          cfg.merge_overlap)]  # fmt: skip
+    objects, merged_label = [], cluster.copy()
+    for group in groups:
+        shape = (
+            shapes[group[0]]
+            if len(group) == 1
+            else geometry_of(
+                cleaned(np.concatenate([q for c in group for q in raw[c]]), **_cleaning(cfg))
+            )
+        )
+        if shape is None:
+            continue
+        members = np.flatnonzero(np.isin(cluster, group))
+        merged_label[members] = group[0]
+        objects.append((group, shape, members))
+    folder = run / "objects"
+    folder.mkdir(exist_ok=True)
+    records = []
+    for n, (group, shape, members) in enumerate(objects):
+        records.append(object_record(n, group, shape, members, seq, table, vectors, names, crops,
+                                     folder))  # fmt: skip
+        _write_cloud(folder / f"object_{n:04d}.ply", shape.points_m, _colour(n))
+    document = {"frame": "map", "poses": source, "sequence": str(seq.path), "objects": records}
+    imageio.atomic_write_text(run / OBJECTS, json.dumps(document, indent=1))
+    write_object_map(run / "map.ply", run / "object_map.ply", [o[1] for o in objects])
+    metrics = {"count": len(records), "clusters": len(kept),
+               "merged": sum(len(g) - 1 for g, _, _ in objects), "poses": source}  # fmt: skip
+    metrics.update(
+        scores(seq, table, cluster, merged_label, records, poses, source, config.discovery)
+    )
+    merge_metrics(run, objects=metrics)
+    return metrics
+
+
+def _object_sized(shape: Geometry | None, cfg: ObjectMapConfig) -> bool:
+    """Enough points, and no side longer than a household object's (furniture, walls and
+    clusters of mixed views are not objects of the map)."""
+    if shape is None or len(shape.points_m) < cfg.min_points:
+        return False
+    return float(np.max(shape.aabb_max_m - shape.aabb_min_m)) <= cfg.max_extent_m
+
+
+def _cleaning(cfg: ObjectMapConfig) -> dict:
+    return {"voxel_m": cfg.voxel_m, "neighbours": cfg.outlier_neighbours,
+            "std_ratio": cfg.outlier_std_ratio, "eps_m": cfg.component_eps_m,
+            "min_points": cfg.component_min_points}  # fmt: skip
+
+
+def cluster_points(seq: Sequence, table, cluster, vectors, poses, cfg, progress=None):
+    """({cluster: [world points (n,3) of each member]}, {cluster: crop PNG bytes of its most
+    typical member}) over one pass through the frames holding clustered proposals."""
+    import cv2
+
+    clustered = np.flatnonzero(cluster >= 0)
+    raw: dict[int, list[np.ndarray]] = {int(c): [] for c in np.unique(cluster[clustered])}
+    typical = {}
+    for c in raw:
+        ids = np.flatnonzero(cluster == c)
+        centre = vectors[ids].mean(axis=0)
+        typical[int(ids[np.argmin(np.linalg.norm(vectors[ids] - centre, axis=1))])] = c
+    crops = {}
+    frames = np.unique(table.frame[clustered])
+    for n, f in enumerate(frames):
+        T = poses[f]
+        ids = table.ids_of(int(f))
+        ids = ids[cluster[ids] >= 0]
+        if T is None or not len(ids):
+            continue
+        frame = seq.frame(int(f))
+        view = DepthView.of(frame.depth_m, frame.intrinsics, T, cfg.depth_width)
+        inside = BoxPoints(view, table.boxes_xyxy_px[ids], cfg.foreground_m)
+        for k, i in enumerate(ids):
+            pts = inside.points[inside.index[inside.starts[k] : inside.starts[k + 1]]]
+            if len(pts):
+                raw[int(cluster[i])].append(transform_points(T, pts))
+            if int(i) in typical:
+                x0, y0, x1, y1 = (int(round(float(v))) for v in table.boxes_xyxy_px[i])
+                patch = frame.rgb[max(0, y0) : max(y0 + 1, y1), max(0, x0) : max(x0 + 1, x1)]
+                ok, png = cv2.imencode(".png", np.ascontiguousarray(patch[:, :, ::-1]))
+                if ok:
+                    crops[typical[int(i)]] = png.tobytes()
+        if progress:
+            progress("object points", n + 1, len(frames))
+    return raw, crops
+
+
+def object_record(n, group, shape: Geometry, members, seq, table, vectors, names, crops, folder):
+    frames = np.unique(table.frame[members])
+    crop = next((crops[c] for c in group if c in crops), None)
+    crop_name = None
+    if crop is not None:
+        crop_name = f"objects/object_{n:04d}.png"
+        imageio.atomic_write_bytes(folder / f"object_{n:04d}.png", crop)
+    mean = vectors[members].mean(axis=0)
+    mean /= max(float(np.linalg.norm(mean)), 1e-12)
+    label = next((names[c] for c in group if c in names), None)
+    return {
+        "id": n,
+        "clusters": [int(c) for c in group],
+        "label": label,
+        "centroid_m": _round(shape.centroid_m),
+        "aabb_min_m": _round(shape.aabb_min_m),
+        "aabb_max_m": _round(shape.aabb_max_m),
+        "obb": {
+            "centre_m": _round(shape.obb_centre_m),
+            "extent_m": _round(shape.obb_extent_m),
+            "R": [_round(r, 6) for r in shape.obb_R],
+        },  # fmt: skip
+        "views": int(len(frames)),
+        "first_frame": str(seq.names[int(frames[0])]),
+        "last_frame": str(seq.names[int(frames[-1])]),
+        "members": int(len(members)),
+        "points": int(len(shape.points_m)),
+        "ply": f"objects/object_{n:04d}.ply",
+        "crop": crop_name,
+        "embedding": _round(mean, 5),
+        "gt_instance": majority_instance(table.gt_instance[members]),
+    }
+
+
+def majority_instance(gt: np.ndarray) -> int | None:
+    """The instance most of an object's proposals lie on (None when background wins or there
+    are no annotations)."""
+    gt = gt[gt >= 0]
+    if not len(gt):
+        return None
+    ids, counts = np.unique(gt, return_counts=True)
+    best = int(ids[np.argmax(counts)])
+    return best if best > 0 else None
+
+
+def scores(seq: Sequence, table, before, after, records, poses, source: str, discovery) -> dict:
+    """Discovery before and after the merge (scored as ``ssod discover`` scores it), instances
+    found, centroid errors (as available)."""
+    out = {}
+    annotated = table.gt_instance >= -1
+    if annotated.any():
+        for name, labels in (("before_merge", before), ("after_merge", after)):
+            s = discovery_scores(
+                labels[annotated], table.gt_instance[annotated], discovery.min_members
+            )
+            out[f"discovery_{name}"] = {"precision": s["precision"], "recall": s["recall"]}
+        seen = _frames_seen(seq)
+        wanted = {i for i, n in seen.items() if n >= 8}
+        found = {r["gt_instance"] for r in records} & wanted
+        out.update(instances_seen8=len(wanted), instances_found=len(found),
+                   instances_missed=sorted(wanted - found))  # fmt: skip
+    truth = read_instance_boxes(seq.path)
+    if truth and records:
+        T = _to_truth(seq, poses, source)
+        centroids = transform_points(T, np.array([r["centroid_m"] for r in records]))
+        seen = _frames_seen(seq)
+        centres = {i: np.array(b["centre_m"]) for i, b in truth.items() if seen.get(i, 0) >= 8}
+        errors = nearest_centroid_errors(centroids, centres)
+        values = [e for _, e in errors.values()]
+        out["centroid_err_m_median"] = float(np.median(values)) if values else None
+        out["centroid_err_m"] = {str(i): e for i, (_, e) in sorted(errors.items())}
+    return out
+
+
+def _frames_seen(seq: Sequence) -> dict[int, int]:
+    seen: dict[int, int] = {}
+    for f in range(len(seq)):
+        for i in {b.instance_id for b in seq.boxes(f) if not b.ignored}:
+            seen[i] = seen.get(i, 0) + 1
+    return seen
+
+
+def _to_truth(seq: Sequence, poses, source: str) -> np.ndarray:
+    """Map frame -> ground-truth world: identity for ground-truth poses, else the rigid
+    alignment of the camera centres (as ATE aligns them)."""
+    if source == "gt" or not seq.has_poses:
+        return np.eye(4)
+    both = [(p[:3, 3], seq.pose(i)[:3, 3]) for i, p in enumerate(poses)
+            if p is not None and seq.pose(i) is not None]  # fmt: skip
+    if len(both) < 3:
+        return np.eye(4)
+    return rigid_alignment(np.array([a for a, _ in both]), np.array([b for _, b in both]))
+
+
+def write_object_map(base: Path, out: Path, shapes: list[Geometry],
+                     colours: list[np.ndarray] | None = None) -> None:  # fmt: skip
+    """``out``: the fused map ``base`` (greyed, where it exists) with each object's points in
+    its colour."""
+    import open3d as o3d
+
+    points, rgb = [], []
+    if base.is_file():
+        cloud = o3d.io.read_point_cloud(str(base))
+        points.append(np.asarray(cloud.points))
+        grey = np.asarray(cloud.colors).mean(axis=1, keepdims=True) if cloud.has_colors() else None
+        rgb.append(np.repeat(0.35 + 0.4 * grey, 3, 1) if grey is not None
+                   else np.full((len(points[-1]), 3), 0.6))  # fmt: skip
+    for n, shape in enumerate(shapes):
+        points.append(shape.points_m)
+        colour = _colour(n) if colours is None else colours[n]
+        rgb.append(np.repeat(colour[None, :] / 255.0, len(shape.points_m), 0))
+    _write_cloud(out, np.concatenate(points or [np.zeros((0, 3))]),
+                 np.concatenate(rgb or [np.zeros((0, 3))]) * 255)  # fmt: skip
+
+
+def _write_cloud(path: Path, points: np.ndarray, colour: np.ndarray) -> None:
+    import open3d as o3d
+
+    from mapping.tsdf import write_point_cloud
+
+    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(points, np.float64)))
+    colours = np.broadcast_to(np.asarray(colour, np.float64) / 255.0, (len(points), 3))
+    cloud.colors = o3d.utility.Vector3dVector(np.array(colours))
+    write_point_cloud(path, cloud)
+
+
+def _colour(n: int) -> np.ndarray:
+    return PALETTE[n % len(PALETTE)].astype(np.float64)
+
+
+def _round(values, digits: int = 4) -> list[float]:
+    return [round(float(v), digits) for v in np.asarray(values).ravel()]
+
+
+# ---- ssod moved ----
+
+
+def read_objects(run: Path) -> dict:
+    path = Path(run) / OBJECTS
+    if not path.is_file():
+        raise InputError(path, "no object map: run `ssod export` on this run folder first")
+    try:
+        document = json.loads(path.read_text())
+        document["objects"][0:0]
+    except (json.JSONDecodeError, KeyError, TypeError):
+        raise InputError(path, "not an objects.json written by ssod export") from None
+    return document
+
+
+def moved(run_a: Path, run_b: Path, config: SsodConfig) -> dict:
+    """Which of run A's objects stayed, moved (how far) or are missing in run B, and B's new
+    ones: ``RUN_B/moved.json``, ``RUN_B/moved_map.ply``; with both scenes' instance boxes,
+    precision and recall of ``moved``."""
+    cfg = config.objects
+    run_a, run_b = Path(run_a), Path(run_b)
+    a, b = read_objects(run_a), read_objects(run_b)
+    T_A_B = _alignment(run_a, run_b, a, b)
+    emb = [np.array([o["embedding"] for o in d["objects"]]).reshape(len(d["objects"]), -1)
+           for d in (a, b)]  # fmt: skip
+    cen_a = np.array([o["centroid_m"] for o in a["objects"]]).reshape(-1, 3)
+    cen_b = transform_points(
+        T_A_B, np.array([o["centroid_m"] for o in b["objects"]]).reshape(-1, 3)
+    )
+    if emb[0].shape[1:] != emb[1].shape[1:] and len(emb[0]) and len(emb[1]):
+        raise InputError(run_b / OBJECTS, "its embeddings differ in size from run A's")
+    found = changes(emb[0], cen_a, emb[1], cen_b, cfg.moved_max_embedding_distance,
+                    cfg.moved_stay_radius_m, cfg.moved_position_weight)  # fmt: skip
+    rows = [{"object_a": c.a, "object_b": c.b, "status": c.status, "distance_m": c.distance_m,
+             "label": _label(a, c.a) or _label(b, c.b)} for c in found]  # fmt: skip
+    counts = {s: sum(r["status"] == s for r in rows) for s in ("stayed", "moved", "missing", "new")}
+    record = {"run_a": str(run_a), "run_b": str(run_b), "T_A_B": T_A_B.tolist(),
+              "counts": counts, "changes": rows}  # fmt: skip
+    metrics = dict(counts)
+    truth = _truly_moved(a, b)
+    if truth is not None:
+        reported = {}
+        for c in found:
+            inst = a["objects"][c.a]["gt_instance"] if c.a is not None else None
+            if inst is not None and inst not in reported and c.status in ("stayed", "moved"):
+                reported[inst] = c.status
+        metrics.update(moved_scores(reported, truth))
+    record["metrics"] = metrics
+    imageio.atomic_write_text(run_b / MOVED, json.dumps(record, indent=1))
+    _write_moved_map(run_a, run_b, a, found)
+    merge_metrics(run_b, moved=metrics)
+    return metrics
+
+
+def _label(document: dict, index: int | None) -> str | None:
+    return None if index is None else document["objects"][index]["label"]
+
+
+def _alignment(run_a: Path, run_b: Path, a: dict, b: dict) -> np.ndarray:
+    """``T_A_B`` from ``ssod align``, or the identity when both maps are in ground truth's
+    world (both runs on ground-truth poses)."""
+    path = run_b / "alignment.json"
+    if path.is_file():
+        try:
+            record = json.loads(path.read_text())
+            if Path(record["run_a"]).resolve() == run_a.resolve():
+                return np.array(record["T_A_B"], np.float64).reshape(4, 4)
+        except (json.JSONDecodeError, KeyError, TypeError, ValueError):
+            raise InputError(path, "not an alignment.json written by ssod align") from None
+    if a["poses"] == "gt" and b["poses"] == "gt":
+        return np.eye(4)
+    raise InputError(run_b, "its map is not in run A's frame: run `ssod align RUN_A RUN_B` first")
+
+
+def _truly_moved(a: dict, b: dict) -> set[int] | None:
+    boxes = [read_instance_boxes(d["sequence"]) for d in (a, b)]
+    if not all(boxes):
+        return None
+    return {
+        i for i in boxes[0]
+        if i in boxes[1]
+        and np.linalg.norm(np.subtract(boxes[0][i]["centre_m"], boxes[1][i]["centre_m"])) > 0.01
+    }  # fmt: skip
+
+
+def _write_moved_map(run_a: Path, run_b: Path, a: dict, found) -> None:
+    """Run A's map with its objects coloured by fate: stayed green, moved orange, missing red."""
+    import open3d as o3d
+
+    shapes, colours = [], []
+    colour = {"stayed": [60, 180, 75], "moved": [245, 130, 48], "missing": [230, 25, 75]}
+    for c in found:
+        if c.a is None:
+            continue
+        cloud = o3d.io.read_point_cloud(str(run_a / a["objects"][c.a]["ply"]))
+        points = np.asarray(cloud.points)
+        if len(points) >= 4:
+            shapes.append(geometry_of(points))
+            colours.append(np.array(colour[c.status], np.float64))
+    write_object_map(run_a / "map.ply", run_b / "moved_map.ply", shapes, colours)
