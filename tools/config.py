@@ -404,7 +404,13 @@ class MappingConfig(Section):
 class DiscoveryConfig(Section):
     """Object discovery by mean-shift over one environment's embeddings (``ssod discover``)."""
 
-    bandwidth: float = Field(0.6, gt=0, le=2, description="Mean-shift bandwidth (flat kernel).")
+    bandwidth: float = Field(
+        0.3,
+        gt=0,
+        le=2,
+        description="Mean-shift bandwidth (flat kernel); chosen on tuning worlds 13 and 14 (the"
+        " paper used 0.6 on its embedding).",
+    )
     min_members: int = Field(8, ge=1, description="Clusters with fewer proposals are dropped.")
     objects_only: bool = Field(
         False,
