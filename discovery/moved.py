@@ -63,17 +63,17 @@ def changes(
     return out
 
 
-def moved_scores(reported: dict[int, str], truly_moved: set[int]) -> dict:
-    """Precision and recall of ``moved`` over instances: ``reported`` maps an instance to the
-    status its object got (instances whose object was matched across the scans), ``truly_moved``
-    the instances that did move."""
+def moved_scores(reported: dict[int, str], truly_moved: set[int], present: set[int]) -> dict:
+    """Precision and recall of the ``moved`` verdicts over instances: ``reported`` maps an
+    instance to the status its scan-A object got, ``truly_moved`` holds the instances that did
+    move, ``present`` those with an object in both scans' maps (the ones a verdict can be
+    right about: a moved instance of them reported missing or stayed is a miss)."""
     said = {i for i, s in reported.items() if s == "moved"}
-    judged = set(reported) & {i for i, s in reported.items() if s in ("moved", "stayed")}
-    moved_judged = truly_moved & judged
+    should = truly_moved & present
     return {
         "precision": len(said & truly_moved) / len(said) if said else None,
-        "recall": len(said & truly_moved) / len(moved_judged) if moved_judged else None,
+        "recall": len(said & should) / len(should) if should else None,
         "reported_moved": len(said),
-        "truly_moved": len(moved_judged),
-        "judged": len(judged),
+        "truly_moved": len(should),
+        "judged": len(present),
     }

@@ -385,14 +385,19 @@ def moved(run_a: Path, run_b: Path, config: SsodConfig) -> dict:
         reported = {}
         for c in found:
             inst = a["objects"][c.a]["gt_instance"] if c.a is not None else None
-            if inst is not None and inst not in reported and c.status in ("stayed", "moved"):
+            if inst is not None and inst not in reported:
                 reported[inst] = c.status
-        metrics.update(moved_scores(reported, truth))
+        present = _instances(a) & _instances(b)
+        metrics.update(moved_scores(reported, truth, present))
     record["metrics"] = metrics
     imageio.atomic_write_text(run_b / MOVED, json.dumps(record, indent=1))
     _write_moved_map(run_a, run_b, a, found)
     merge_metrics(run_b, moved=metrics)
     return metrics
+
+
+def _instances(document: dict) -> set[int]:
+    return {o["gt_instance"] for o in document["objects"] if o["gt_instance"] is not None}
 
 
 def _label(document: dict, index: int | None) -> str | None:

@@ -40,7 +40,9 @@ def test_position_settles_look_alikes():
 
 
 def test_moved_scores():
-    reported = {1: "moved", 2: "stayed", 3: "moved", 4: "stayed"}
-    s = moved_scores(reported, truly_moved={1, 2, 7})
-    assert s["precision"] == 0.5 and s["recall"] == 0.5 and s["truly_moved"] == 2
-    assert moved_scores({}, {1})["precision"] is None
+    reported = {1: "moved", 2: "stayed", 3: "moved", 4: "stayed", 5: "missing"}
+    # 7 moved but is in no object map; 5 moved, is in both maps, and was reported missing.
+    s = moved_scores(reported, truly_moved={1, 2, 5, 7}, present={1, 2, 3, 4, 5})
+    assert s["precision"] == 0.5 and s["recall"] == 1 / 3 and s["truly_moved"] == 3
+    assert s["judged"] == 5
+    assert moved_scores({}, {1}, {1})["precision"] is None
