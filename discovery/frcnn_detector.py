@@ -38,9 +38,11 @@ class FrameBoxes:
     labels: np.ndarray
 
 
-def with_classes(model, classes: np.ndarray):
+def with_classes(model, classes: np.ndarray, proposals: int = 300):
     """``model`` with a box predictor for background plus ``classes`` (their order gives the
-    predictor's indices 1..C), everything but the RPN and the box head frozen."""
+    predictor's indices 1..C), everything but the RPN and the box head frozen, and the RPN's
+    ``proposals`` best boxes of an image through the box head at test time (300, the Faster
+    R-CNN paper's; torchvision's 1,000 make the box head the cost of a CPU pass)."""
     from torchvision.models.detection.faster_rcnn import FastRCNNPredictor
 
     inputs = model.roi_heads.box_predictor.cls_score.in_features
@@ -49,6 +51,7 @@ def with_classes(model, classes: np.ndarray):
         p.requires_grad_(False)
     model.roi_heads.score_thresh = 0.001  # rank every detection for AP, as COCO evaluation does
     model.roi_heads.detections_per_img = 100
+    model.rpn._post_nms_top_n = {**model.rpn._post_nms_top_n, "testing": int(proposals)}
     model.ssod_classes = np.asarray(classes, np.int64)
     return model
 
@@ -98,3 +101,13 @@ def detections(model, rgb: np.ndarray, device) -> tuple[np.ndarray, np.ndarray, 
         model.ssod_classes[index - 1],
         out["scores"].cpu().numpy().astype(np.float32),
     )
+
+
+def by_frame(frame: np.ndarray, boxes_xyxy_px: np.ndarray, labels: np.ndarray) -> list[FrameBoxes]:
+    """Labelled boxes (one row each) grouped into one ``FrameBoxes`` per frame, frame order."""
+    frame = np.asarray(frame, np.int64)
+    return [
+        FrameBoxes(int(f), np.asarray(boxes_xyxy_px, np.float32)[frame == f],
+                   np.asarray(labels, np.int64)[frame == f])
+        for f in np.unique(frame)
+    ]  # fmt: skip

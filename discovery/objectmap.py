@@ -67,7 +67,11 @@ def geometry_of(points_m: np.ndarray) -> Geometry | None:
     points_m = np.asarray(points_m, np.float64)
     cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points_m))
     try:
-        obb = cloud.get_minimal_oriented_bounding_box()
+        with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
+            obb = cloud.get_minimal_oriented_bounding_box()
+        R = np.asarray(obb.R)
+        if not np.allclose(R @ R.T, np.eye(3), atol=1e-6):  # Open3D's hull on near-flat points
+            raise RuntimeError("not a rotation")
     except RuntimeError:  # degenerate (flat or collinear) points: the axis-aligned box instead
         obb = cloud.get_axis_aligned_bounding_box().get_oriented_bounding_box()
     return Geometry(

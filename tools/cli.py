@@ -449,6 +449,7 @@ def _show_fewshot(summary: dict) -> None:
         ("SSOD-Dist", summary["ssod_dist"]),
         ("supervised", summary["baseline"]["supervised"]),
         ("untrained NN", summary["baseline"]["untrained"]),
+        ("supervised Faster R-CNN", summary["baseline"].get("supervised_frcnn", {"map50": {}})),
     )
     shots = sorted({k for _, r in rows for k in r["map50"]}, key=lambda k: int(k[1:]))
     table = Table("method", *shots, title="mAP @ IoU 0.5 (per instance, mean over draws)")
@@ -457,7 +458,7 @@ def _show_fewshot(summary: dict) -> None:
             table.add_row(name, *(_figure(r["map50"].get(k)) for k in shots))
     cluster = summary["ssod_cluster"]
     table.add_row(
-        f"SSOD-Cluster ({cluster['labels_spent']} labels)",
+        f"SSOD-Cluster, {cluster['detector']} ({cluster['labels_spent']} labels)",
         *([_figure(cluster["map50"])] * len(shots)),
     )
     console.print(table)
@@ -539,6 +540,38 @@ def align_command(
     console.print(f"T_A_B written to {escape(str(run_a))}/alignment.json and {escape(str(run_b))}")
     if not record["accepted"]:
         errors.print("warning: the maps did not align well enough to trust T_A_B", markup=False)
+
+
+@app.command("run")
+def run_command(
+    train_seq: Annotated[Path, typer.Argument(help="The training scan (AVD scene or TUM).")],
+    out: Annotated[
+        Path, typer.Option("--out", "-o", help="Run folder (the test scan's in test/).")
+    ],
+    test: Annotated[
+        Path | None, typer.Option("--test", help="A test scan: few-shot detection, what moved.")
+    ] = None,
+    poses: Annotated[
+        str | None, typer.Option("--poses", help="gt, estimate (default) or refine.")
+    ] = None,
+    from_stage: Annotated[
+        str | None, typer.Option("--from", help="Redo from this stage on (map, propose, ...).")
+    ] = None,
+) -> None:
+    """The whole pipeline: poses, map, proposals, association, training, embedding, discovery,
+    few-shot detection, object maps, what moved; stages up to date are skipped."""
+    from tools.pipeline import headline, run
+
+    config = with_overrides(_config(), "mapping", poses=poses)
+    result = _run_stage(run, train_seq, out, config, test_seq=test, from_stage=from_stage)
+    table = Table("stage", "", "seconds", title=f"{escape(str(out))}: stages")
+    for name, status, seconds in result["stages"]:
+        table.add_row(name, status, f"{seconds:.1f}")
+    console.print(table)
+    _show_figures("headline", dict(headline(result["metrics"])))
+    console.print(
+        f"outputs in {escape(str(out))}" + (f" and {escape(str(out / 'test'))}" if test else "")
+    )
 
 
 @app.command("info")

@@ -463,6 +463,30 @@ class FewshotConfig(Section):
         description="SSOD-Cluster: a proposal outside the named clusters is background when it"
         " overlaps no named proposal of its frame above this IoU.",
     )
+    cluster_detector: Literal["head", "frcnn"] = Field(
+        "head",
+        description="SSOD-Cluster's detector: head (a classifier over the proposals' embeddings,"
+        " background a class) or frcnn (Faster R-CNN's RPN and box head fine-tuned on the named"
+        " clusters' boxes, as the paper; needs frcnn_weights).",
+    )
+    supervised_frcnn: bool = Field(
+        False,
+        description="Also the supervised baseline by Faster R-CNN fine-tuning on the k boxes"
+        " (baseline.supervised_frcnn; one fine-tuning per k and draw; needs frcnn_weights).",
+    )
+    frcnn_weights: Path | None = Field(
+        None,
+        description="Faster R-CNN ResNet-50-FPN .pth the fine-tuning starts from; null ="
+        " torchvision's cache; 'random' = random initialisation (tests only).",
+    )
+    frcnn_min_size: int = Field(
+        800, ge=32, description="Fine-tuning: images resized to this short side first (px)."
+    )
+    frcnn_proposals: int = Field(
+        300, ge=1, le=5000, description="Fine-tuned detector: RPN boxes an image at test time."
+    )
+    frcnn_steps: int = Field(500, ge=1, description="Fine-tuning: SGD steps of 2 frames.")
+    frcnn_lr: float = Field(0.005, gt=0, le=1, description="Fine-tuning: SGD learning rate.")
     seed: int = Field(0, ge=0, description="Seed of the draws and the supervised training.")
 
     @model_validator(mode="after")

@@ -12,9 +12,11 @@ paper's tables compare, and writes into ``TEST_RUN/fewshot/``:
 
 Methods: ``ssod_dist`` (k labelled boxes per instance, nearest labelled embedding, score
 2 - distance), ``baseline.untrained`` (the same on the untrained embedder),
-``baseline.supervised`` (the same network trained on the k boxes with labels) and
-``ssod_cluster`` (named clusters of the training run, a classifier head over embeddings). mAP is
-AP at IoU 0.5 per instance (pycocotools), averaged over instances, then over the draws.
+``baseline.supervised`` (the same network trained on the k boxes with labels), with
+``fewshot.supervised_frcnn`` ``baseline.supervised_frcnn`` (Faster R-CNN fine-tuned on the k
+boxes), and ``ssod_cluster`` (named clusters of the training run: a classifier head over
+embeddings, or with ``fewshot.cluster_detector: frcnn`` Faster R-CNN fine-tuned on their boxes).
+mAP is AP at IoU 0.5 per instance (pycocotools), averaged over instances, then over the draws.
 """
 
 from __future__ import annotations
@@ -47,6 +49,12 @@ from perception.table import EMBEDDINGS, PROPOSALS, ProposalTable
 from tools.config import EmbeddingConfig, PerceptionConfig, SsodConfig
 from tools.discovery_stage import CLUSTERS, read_cluster_labels, read_embeddings
 from tools.figures import png_bytes, pyplot
+from tools.frcnn_fewshot import (
+    detector_from_record,
+    detector_record,
+    scan_detections,
+    trained_detector,
+)
 from tools.labelling import LABELS, read_labels
 from tools.perception_stage import (
     EMBEDDER,
@@ -109,10 +117,9 @@ def fewshot(
         for name, m in (("trained", model), ("untrained", untrained))
     }  # fmt: skip
 
-    def scored(method: str, classified: tuple[np.ndarray, np.ndarray]) -> dict:
-        detections = coco.Detections(
-            test_table.frame, test_table.boxes_xyxy_px, classified[0], classified[1]
-        )
+    def scored(method: str, detections: coco.Detections | tuple[np.ndarray, np.ndarray]) -> dict:
+        if isinstance(detections, tuple):  # (labels, scores) of the test scan's proposals
+            detections = coco.Detections(test_table.frame, test_table.boxes_xyxy_px, *detections)
         found = coco.results(detections)
         imageio.atomic_write_text(out / "detections" / f"{method}.json", json.dumps(found))
         return coco.ap50_per_category(gt, found, sorted(instances))
@@ -121,6 +128,7 @@ def fewshot(
         "ssod_dist": {},
         "untrained": {},
         "supervised": {},
+        "supervised_frcnn": {},
     }
     objects = np.flatnonzero(kind > 0)
     largest = max(cfg.shots)
@@ -149,12 +157,31 @@ def fewshot(
                 per_draw["supervised"].setdefault(k, []).append(
                     scored(f"supervised_k{k}_d{d}", head.classify(test_s))
                 )
+            if cfg.supervised_frcnn:
+                seed = cfg.seed * 1000 + k * 10 + d
+                tuned = trained_detector(
+                    train_seq, labelled.frame[ex], labelled.boxes_xyxy_px[ex], kind[ex], cfg,
+                    seed, device,
+                )  # fmt: skip
+                per_draw["supervised_frcnn"].setdefault(k, []).append(
+                    scored(f"supervised_frcnn_k{k}_d{d}", scan_detections(tuned, test_seq, device))
+                )
 
     step("ssod-cluster")
     cluster = ssod_cluster(train_run, train_seq, train_table, labels, cfg)
-    if cluster["head"] is not None:
-        cluster["ap"] = scored("ssod_cluster", cluster["head"].classify(vectors["trained"][0]))
-        save_detector(out / "detector_cluster.pt", model, saved, config, cluster["head"],
+    named = cluster["target"] > 0
+    if named.any():
+        if cfg.cluster_detector == "frcnn":
+            classifier = trained_detector(
+                train_seq, train_table.frame[named], train_table.boxes_xyxy_px[named],
+                cluster["target"][named], cfg, cfg.seed, device,
+            )  # fmt: skip
+            found = scan_detections(classifier, test_seq, device)
+        else:
+            classifier = cluster_head(train_run, train_table, cluster["target"], cfg)
+            found = classifier.classify(vectors["trained"][0])
+        cluster["ap"] = scored("ssod_cluster", found)
+        save_detector(out / "detector_cluster.pt", model, saved, config, classifier,
                       {**instances, **cluster["extra_names"]})  # fmt: skip
     categories = {i: c for i, (_, c) in instances.items()}
     summary = {
@@ -162,6 +189,11 @@ def fewshot(
         "baseline": {
             "supervised": _summary(per_draw["supervised"], categories),
             "untrained": _summary(per_draw["untrained"], categories),
+            **(
+                {"supervised_frcnn": _summary(per_draw["supervised_frcnn"], categories)}
+                if cfg.supervised_frcnn
+                else {}
+            ),
         },
         "ssod_cluster": {
             "map50": coco.mean_ap(cluster["ap"]) if "ap" in cluster else None,
@@ -169,7 +201,8 @@ def fewshot(
             "labels_spent": cluster["spent"],
             "named": cluster["named"],
             "labels": cluster["source"],
-            "training_boxes": cluster["boxes"],
+            "training_boxes": int(named.sum()),
+            "detector": cfg.cluster_detector,
         },
         "fewshot": {
             "train_run": str(train_run),
@@ -248,8 +281,10 @@ def supervised_detector(labelled, examples, inputs, emb_cfg, cfg, k: int, draw: 
 
 
 def ssod_cluster(run: Path, seq: Sequence, table: ProposalTable, labels: Path | None, cfg) -> dict:
-    """SSOD-Cluster's head from the run's clusters and their names (``labels.yaml`` from
-    ``ssod label`` when given or present in the run, else the oracle on the annotations)."""
+    """SSOD-Cluster's training targets from the run's clusters and their names (``labels.yaml``
+    from ``ssod label`` when given or present in the run, else the oracle on the annotations):
+    ``target`` per proposal, the class id of a named cluster's member, ``BACKGROUND`` for a
+    proposal overlapping no named one of its frame above ``background_iou``, -1 for the rest."""
     cluster = read_cluster_labels(run / CLUSTERS, len(table))
     path = labels if labels is not None else run / LABELS
     extra: dict[int, tuple[str, str]] = {}
@@ -259,14 +294,12 @@ def ssod_cluster(run: Path, seq: Sequence, table: ProposalTable, labels: Path | 
     else:
         named, spent = oracle_names(cluster, table.gt_instance)
         source = "oracle"
-    result = {"head": None, "spent": spent, "named": len(named), "source": source,
-              "extra_names": extra, "boxes": 0}  # fmt: skip
     target = np.full(len(table), -1, np.int64)
     for c, instance in named.items():
         target[cluster == c] = instance
+    result = {"target": target, "spent": spent, "named": len(named), "source": source,
+              "extra_names": extra}  # fmt: skip
     positive = target > 0
-    if not positive.any():
-        return result
     near_named = np.zeros(len(table), bool)
     for f in np.unique(table.frame[positive]):
         ids = table.ids_of(f)
@@ -275,11 +308,15 @@ def ssod_cluster(run: Path, seq: Sequence, table: ProposalTable, labels: Path | 
             cfg.background_iou
         )
     target[~positive & ~near_named] = BACKGROUND
+    return result
+
+
+def cluster_head(run: Path, table: ProposalTable, target: np.ndarray, cfg) -> LinearHead:
+    """SSOD-Cluster's default detector: a classifier over the run's proposal embeddings,
+    trained on ``ssod_cluster``'s targets (background a class)."""
     vectors = read_embeddings(run / EMBEDDINGS, len(table))
     rows = np.flatnonzero(target >= 0)
-    result["head"] = fit_head(vectors[rows], target[rows], cfg.seed, cfg.head_c)
-    result["boxes"] = int(positive.sum())
-    return result
+    return fit_head(vectors[rows], target[rows], cfg.seed, cfg.head_c)
 
 
 def named_from_file(path: Path, seq: Sequence) -> tuple[dict[int, int], int, dict]:
@@ -363,10 +400,13 @@ def map_plot(summary: dict) -> bytes:
 def save_detector(path: Path, model: Embedder, saved: dict, config: SsodConfig, classifier,
                   names: dict[int, tuple[str, str]]) -> None:  # fmt: skip
     """One file holding everything ``ssod detect`` needs: the embedder, its classifier, the
-    class names and the proposal settings the embeddings were made with."""
+    class names and the proposal settings the embeddings were made with; for a fine-tuned
+    Faster R-CNN (``classifier`` from ``trained_detector``) the whole network instead."""
     import torch
 
-    if isinstance(classifier, NearestExamples):
+    if hasattr(classifier, "ssod_classes"):
+        body = {"method": "frcnn", "frcnn": detector_record(classifier, config.fewshot)}
+    elif isinstance(classifier, NearestExamples):
         body = {"method": "dist", "examples": torch.from_numpy(classifier.vectors),
                 "example_labels": torch.from_numpy(classifier.labels)}  # fmt: skip
     else:
@@ -375,7 +415,8 @@ def save_detector(path: Path, model: Embedder, saved: dict, config: SsodConfig, 
                 "classes": torch.from_numpy(classifier.classes)}  # fmt: skip
     save_torch(
         {"format": DETECTOR_FORMAT, **body,
-         "embedder": {"kind": model.kind, "config": model.config(), "state": model.state_dict()},
+         "embedder": None if body["method"] == "frcnn" else
+                     {"kind": model.kind, "config": model.config(), "state": model.state_dict()},
          "embedding": saved.get("embedding", {}),
          "perception": config.perception.model_dump(mode="json"),
          "names": {int(i): list(v) for i, v in names.items()}},
@@ -383,8 +424,9 @@ def save_detector(path: Path, model: Embedder, saved: dict, config: SsodConfig, 
     )  # fmt: skip
 
 
-def load_detector(path: Path) -> tuple[Embedder, object, dict]:
-    """(embedder, classifier, the file's record) of a detector file, or a clear error."""
+def load_detector(path: Path) -> tuple[Embedder | None, object, dict]:
+    """(embedder, classifier, the file's record) of a detector file, or a clear error; a
+    fine-tuned Faster R-CNN is its own classifier and has no embedder."""
     import torch
 
     path = Path(path)
@@ -394,10 +436,14 @@ def load_detector(path: Path) -> tuple[Embedder, object, dict]:
         saved = torch.load(path, map_location="cpu", weights_only=False)
         if saved.get("format") != DETECTOR_FORMAT:
             raise KeyError("format")
-        e = saved["embedder"]
-        model = rebuilt(e["kind"], e["config"])
-        model.load_state_dict(e["state"])
-        if saved["method"] == "dist":
+        model = None
+        if saved["method"] != "frcnn":
+            e = saved["embedder"]
+            model = rebuilt(e["kind"], e["config"])
+            model.load_state_dict(e["state"])
+        if saved["method"] == "frcnn":
+            classifier = detector_from_record(saved["frcnn"])
+        elif saved["method"] == "dist":
             classifier = NearestExamples(saved["examples"].numpy(), saved["example_labels"].numpy())
         else:
             classifier = LinearHead(
@@ -426,13 +472,18 @@ def detect(
     seq = open_configured(Path(sequence), config.reader)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    source = proposal_source(PerceptionConfig.model_validate(saved["perception"]))
-    table, _ = proposal_table(seq, source, progress)
-    emb_cfg = EmbeddingConfig.model_validate(saved["embedding"])
     device = device_of(config.perception.embedding.device)
-    vectors = embed_table(model, model_inputs(model, seq, table, emb_cfg), table, device)
-    labels, scores = classifier.classify(vectors)
-    found = coco.results(coco.Detections(table.frame, table.boxes_xyxy_px, labels, scores))
+    if model is None:
+        detections = scan_detections(classifier, seq, device, progress)
+    else:
+        source = proposal_source(PerceptionConfig.model_validate(saved["perception"]))
+        table, _ = proposal_table(seq, source, progress)
+        emb_cfg = EmbeddingConfig.model_validate(saved["embedding"])
+        vectors = embed_table(model, model_inputs(model, seq, table, emb_cfg), table, device)
+        detections = coco.Detections(
+            table.frame, table.boxes_xyxy_px, *classifier.classify(vectors)
+        )
+    found = coco.results(detections)
     imageio.atomic_write_text(out / "detections.json", json.dumps(found))
     images = [{"id": i.id, "file_name": i.file_name, "width": i.width, "height": i.height}
               for i in coco_images(seq)]  # fmt: skip
@@ -445,21 +496,24 @@ def detect(
         imageio.atomic_write_text(out / "coco_gt.json", json.dumps(gt))
         result["map50"] = coco.mean_ap(coco.ap50_per_category(gt, found, sorted(names)))
     if draw:
-        draw_detections(seq, table, labels, scores, names, min_score, out / "frames")
+        draw_detections(seq, detections, names, min_score, out / "frames")
     return result
 
 
-def draw_detections(seq, table, labels, scores, names, min_score: float, folder: Path) -> None:
+def draw_detections(
+    seq: Sequence, found: coco.Detections, names: dict, min_score: float, folder: Path
+) -> None:
     """Each frame as a JPEG with its detections scored at least ``min_score``."""
     import cv2
 
     folder.mkdir(parents=True, exist_ok=True)
+    labels, scores = found.instance, found.score
     for f in range(len(seq)):
         image = np.ascontiguousarray(seq.frame(f).rgb[:, :, ::-1])
-        for i in table.ids_of(f):
+        for i in np.flatnonzero(found.frame == f):
             if scores[i] < min_score:
                 continue
-            x0, y0, x1, y1 = (int(round(float(v))) for v in table.boxes_xyxy_px[i])
+            x0, y0, x1, y1 = (int(round(float(v))) for v in found.boxes_xyxy_px[i])
             colour = tuple(
                 int(c) for c in np.random.default_rng(int(labels[i])).integers(60, 255, 3)
             )

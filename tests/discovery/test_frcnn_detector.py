@@ -8,6 +8,7 @@ import torch
 from discovery.frcnn_detector import (
     FinetuneSettings,
     FrameBoxes,
+    by_frame,
     detections,
     finetune,
     with_classes,
@@ -17,7 +18,7 @@ from perception.frcnn import RANDOM, faster_rcnn
 
 def test_finetuning_trains_the_heads_only_and_detects_known_classes():
     torch.manual_seed(0)
-    model = with_classes(faster_rcnn(RANDOM, min_size=96), np.array([4, 9]))
+    model = with_classes(faster_rcnn(RANDOM, min_size=96), np.array([4, 9]), proposals=20)
     frames = {}
     labelled = []
     for f in range(3):
@@ -35,3 +36,11 @@ def test_finetuning_trains_the_heads_only_and_detects_known_classes():
     boxes, labels, scores = detections(model, frames[0], "cpu")
     assert boxes.shape[1:] == (4,) and len(boxes) == len(labels) == len(scores)
     assert set(labels.tolist()) <= {4, 9}
+
+
+def test_by_frame_groups_rows_in_frame_order():
+    boxes = np.arange(16, dtype=np.float32).reshape(4, 4)
+    grouped = by_frame(np.array([5, 2, 5, 2]), boxes, np.array([1, 2, 3, 4]))
+    assert [g.frame for g in grouped] == [2, 5]
+    assert np.array_equal(grouped[0].boxes_xyxy_px, boxes[[1, 3]])
+    assert grouped[1].labels.tolist() == [1, 3]

@@ -163,3 +163,37 @@ def test_stages_say_what_to_run_first(ssod, scans, tmp_path):
     code, _, err = ssod("moved", run, scans / "g2")
     assert code == 2 and "objects.json" in err
     assert not (run / "fewshot").exists() and not (run / "objects.json").exists()
+
+
+def test_the_paper_detector_fine_tunes_faster_rcnn_and_detect_applies_it(
+    ssod, discovered, perception_world, tmp_path
+):
+    root, _, _ = discovered
+    cfg = tmp_path / "frcnn.yaml"
+    cfg.write_text(QUICK.split("fewshot:")[0] + (
+        "fewshot: {shots: [1], draws: 1, untrained_shots: [1], supervised: false,"
+        " supervised_frcnn: true, cluster_detector: frcnn, frcnn_weights: random,"
+        " frcnn_min_size: 64, frcnn_steps: 2, frcnn_proposals: 20}\n"
+    ) + "objects:" + QUICK.split("objects:")[1])  # fmt: skip
+    for name in ("g1", "g2"):
+        shutil.copytree(root / name, tmp_path / name)
+    shutil.rmtree(tmp_path / "g2" / "fewshot")
+    code, stdout, err = ssod("-c", cfg, "fewshot", tmp_path / "g1", tmp_path / "g2")
+    assert code == 0, err
+    m = json.loads((tmp_path / "g2" / "metrics.json").read_text())
+    assert set(m["baseline"]["supervised_frcnn"]["map50"]) == {"k1"}
+    assert m["ssod_cluster"]["detector"] == "frcnn" and 0.0 <= m["ssod_cluster"]["map50"] <= 1.0
+    assert "supervised Faster R-CNN" in stdout
+    fewshot = tmp_path / "g2" / "fewshot"
+    found = json.loads((fewshot / "detections" / "ssod_cluster.json").read_text())
+    assert all(d["category_id"] > 0 for d in found)  # background is never a detection
+    assert (fewshot / "detections" / "supervised_frcnn_k1_d0.json").is_file()
+    out = tmp_path / "det"
+    model = fewshot / "detector_cluster.pt"
+    code, stdout, err = ssod("-c", cfg, "detect", model, perception_world / "grid_2", "--out", out,
+                             "--draw", "--min-score", "0")  # fmt: skip
+    assert code == 0, err
+    images = json.loads((out / "images.json").read_text())
+    assert "frcnn" in stdout and len(list((out / "frames").glob("*.jpg"))) == len(images)
+    detections = json.loads((out / "detections.json").read_text())
+    assert {d["image_id"] for d in detections} <= {i["id"] for i in images}
