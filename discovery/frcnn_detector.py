@@ -91,10 +91,10 @@ def finetune(
 
 @torch.no_grad()
 def detections(model, rgb: np.ndarray, device) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(boxes (n,4) float32, class ids (n,), scores (n,)) the fine-tuned model finds in one
-    frame."""
+    """(boxes (n,4) float32, class ids (n,), scores (n,)) the fine-tuned model (in eval mode,
+    on ``device``, as ``finetune`` leaves it) finds in one frame."""
     image = torch.from_numpy(np.ascontiguousarray(rgb)).permute(2, 0, 1).float().div(255)
-    out = model.to(device).eval()([image.to(device)])[0]
+    out = model([image.to(device)])[0]
     index = out["labels"].cpu().numpy()
     return (
         out["boxes"].cpu().numpy().astype(np.float32),

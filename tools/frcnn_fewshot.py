@@ -55,6 +55,7 @@ def scan_detections(
     model, seq: Sequence, device, progress: Progress | None = None
 ) -> coco.Detections:
     """The detector run over every frame of ``seq``."""
+    model.to(device).eval()
     frames, boxes, labels, scores = [], [], [], []
     for f in range(len(seq)):
         b, c, s = detections(model, seq.frame(f).rgb, device)

@@ -193,9 +193,10 @@ def run(
     redo = set(names[names.index(from_stage) :]) if from_stage else set()
     record = _read_stages(out)
     keys: dict[str, str] = {}
+    dumped = config.model_dump(mode="json")
     done = []
     for stage in stages:
-        keys[stage.name] = stage_key(stage, config, sequences, keys)
+        keys[stage.name] = stage_key(stage, dumped, sequences, keys)
         entry = record["stages"].get(stage.name, {})
         fresh = entry.get("key") == keys[stage.name] and all(
             (out / p).exists() for p in stage.outputs
@@ -222,19 +223,12 @@ def run(
     return {"stages": done, "metrics": metrics, "out": str(out)}
 
 
-def stage_key(stage: Stage, config: SsodConfig, sequences: dict, keys: dict[str, str]) -> str:
-    """The hash a stage's outputs are made under: its config sections, the sequences, and the
-    keys of the stages it reads."""
-    dumped = config.model_dump(mode="json")
-    sections = {}
-    for dotted in stage.sections:
-        value = dumped
-        for part in dotted.split("."):
-            value = value[part]
-        sections[dotted] = value
+def stage_key(stage: Stage, dumped: dict, sequences: dict, keys: dict[str, str]) -> str:
+    """The hash a stage's outputs are made under: its sections of the ``dumped`` config, the
+    sequences, and the keys of the stages it reads."""
     document = {
         "stage": stage.name,
-        "sections": sections,
+        "sections": {dotted: _get(dumped, dotted) for dotted in stage.sections},
         "sequences": {k: str(Path(v).resolve()) for k, v in sequences.items()},
         "after": [keys[a] for a in stage.after if a in keys],
     }
