@@ -9,6 +9,9 @@ from __future__ import annotations
 
 import os
 import secrets
+import shutil
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 import cv2
@@ -89,6 +92,27 @@ def atomic_write_bytes(path: str | Path, data: bytes) -> None:
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise
+
+
+@contextmanager
+def folder_written_whole(out: Path, what: str = "") -> Iterator[Path]:
+    """A temporary folder beside ``out`` to write into, renamed to ``out`` when the block ends
+    and removed if it raises (Ctrl-C included): no half-written folder ever stands at ``out``.
+    ``out`` must not exist or be an empty folder."""
+    out = Path(out)
+    if out.exists() and (not out.is_dir() or any(out.iterdir())):
+        raise InputError(out, f"already exists and is not empty; choose another {what or 'folder'}")
+    partial = out.with_name(f".{out.name}.partial")
+    shutil.rmtree(partial, ignore_errors=True)
+    partial.mkdir(parents=True)
+    try:
+        yield partial
+    except BaseException:
+        shutil.rmtree(partial, ignore_errors=True)
+        raise
+    if out.exists():
+        out.rmdir()
+    partial.rename(out)
 
 
 def _write_encoded(path: Path, ext: str, array: np.ndarray, params: list[int]) -> None:

@@ -27,6 +27,12 @@ def detect_format(folder: str | Path) -> str:
     folder = Path(folder)
     if not folder.exists():
         raise InputError(folder, f"does not exist; {_EXPECTED}")
+    from mapping.rosbag import is_bag
+
+    if is_bag(folder):
+        raise InputError(
+            folder, "is a ROS bag: make it a folder first with `ssod import BAG --out DIR`"
+        )
     if not folder.is_dir():
         raise InputError(folder, f"is a file, not a folder; {_EXPECTED}")
     if (folder / "jpg_rgb").is_dir():

@@ -19,7 +19,13 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 from rich.table import Table
 
 from mapping.errors import InputError
-from tools.config import SsodConfig, commented_yaml, load_config, with_overrides
+from tools.config import (
+    DEMO_PRESET,
+    SsodConfig,
+    commented_yaml,
+    load_config,
+    with_overrides,
+)
 
 if TYPE_CHECKING:  # the commands import these themselves, so `ssod --help` stays quick
     from tools.seqinfo import SequenceInfo
@@ -30,7 +36,10 @@ EXAMPLES = """
 Examples:
 
 \b
-  ssod demo                                   # a synthetic house, generated and summarised
+  ssod demo                                   # a synthetic house, every stage, report.html
+  ssod run worlds/h7/grid_1 --test worlds/h7/grid_2 --out runs/h7   # the whole pipeline
+  ssod compare worlds/h7/grid_1 --out runs/cmp   # ground-truth against estimated poses
+  ssod import robot.bag --out seq/robot       # a ROS 1/2 bag or MCAP file as a TUM folder
   ssod synth --out worlds/house7 --seed 7     # a world: two scans, robot tour + grid scan
   ssod info worlds/house7/grid_1              # what a sequence holds (AVD or TUM folder)
   ssod info rgbd_dataset_freiburg1_desk --fx 517.3 --fy 516.5 --cx 318.6 --cy 255.3
@@ -88,9 +97,13 @@ def config_command(
     out: Annotated[
         Path | None, typer.Option("--out", help="Write it to this file instead.")
     ] = None,
+    demo: Annotated[
+        bool, typer.Option("--demo", help="The demo's: its preset under --config.")
+    ] = False,
 ) -> None:
     """Print the resolved configuration (defaults plus --config) as commented YAML."""
-    text = commented_yaml(_config()) + "\n"
+    config = load_config(State.config_path, DEMO_PRESET) if demo else _config()
+    text = commented_yaml(config) + "\n"
     if out is None:
         sys.stdout.write(text)
         return
@@ -208,20 +221,17 @@ def _show_world(summary: WorldSummary) -> None:
 
 @app.command("demo")
 def demo_command(
-    out: Annotated[Path, typer.Option("--out", "-o", help="Where the demo world goes.")] = DEMO_OUT,
+    out: Annotated[Path, typer.Option("--out", "-o", help="Where the demo goes.")] = DEMO_OUT,
 ) -> None:
-    """The main job on the embedded default: generate the default house and summarise it."""
-    from tools.synth.world import load_summary
+    """The main job on the embedded default: generate the default house (two scans, kept for
+    later runs), run every stage on it, print the headline figures and the report's path."""
+    from tools.demo import demo
 
-    config = _config()
-    existing = load_summary(out, config.synth)
-    if existing is not None:
-        console.print(
-            f"{escape(str(out))} already holds this world; showing it (remove it to regenerate)"
-        )
-        _show_world(existing)
-        return
-    _generate_and_show(out, config)
+    result = _run_stage(demo, out, load_config(State.config_path, DEMO_PRESET))
+    _show_world(result["world"])
+    _show_run(result)
+    console.print(f"demo took {result['seconds']:.0f} s; report: "
+                  f"{escape(str(Path(result['out']) / 'report.html'))}")  # fmt: skip
 
 
 @app.command("map")
@@ -560,17 +570,82 @@ def run_command(
 ) -> None:
     """The whole pipeline: poses, map, proposals, association, training, embedding, discovery,
     few-shot detection, object maps, what moved; stages up to date are skipped."""
-    from tools.pipeline import headline, run
+    from tools.pipeline import run
 
     config = with_overrides(_config(), "mapping", poses=poses)
-    result = _run_stage(run, train_seq, out, config, test_seq=test, from_stage=from_stage)
+    _show_run(_run_stage(run, train_seq, out, config, test_seq=test, from_stage=from_stage))
+
+
+def _show_run(result: dict) -> None:
+    """``ssod run``'s stage table, headline figures and output folders."""
+    from tools.pipeline import headline
+
+    out = Path(result["out"])
     table = Table("stage", "", "seconds", title=f"{escape(str(out))}: stages")
     for name, status, seconds in result["stages"]:
         table.add_row(name, status, f"{seconds:.1f}")
     console.print(table)
     _show_figures("headline", dict(headline(result["metrics"])))
+    test = " and " + escape(str(out / "test")) if "test" in result["metrics"] else ""
+    console.print(f"outputs in {escape(str(out))}{test}")
+
+
+@app.command("compare")
+def compare_command(
+    sequence: Annotated[Path, typer.Argument(help="An annotated sequence with its own poses.")],
+    out: Annotated[Path, typer.Option("--out", "-o", help="Folder for both runs and the table.")],
+) -> None:
+    """The sequence on ground-truth poses and on estimated ones, side by side: ATE,
+    association, discovery and object centroid error (what SLAM error costs)."""
+    from tools.compare import compare
+    from tools.report import COMPARE_ROWS
+
+    record = _run_stage(compare, sequence, out, _config())
+    table = Table("", *record["sources"], title=f"{escape(str(sequence))}: poses compared")
+    for name, key in COMPARE_ROWS:
+        table.add_row(
+            name, *(escape(_figure(record["figures"][s][key])) for s in record["sources"])
+        )
+    console.print(table)
+    console.print(f"report: {escape(str(out / 'report.html'))}")
+
+
+@app.command("report")
+def report_command(
+    run: Annotated[Path, typer.Argument(help="A run folder (from `ssod run` or the stages).")],
+) -> None:
+    """Write (again) the run folder's report.html from the files its stages left."""
+    from tools.report import write_report
+
+    console.print(f"report: {escape(str(write_report(run, _config())))}")
+
+
+@app.command("import")
+def import_command(
+    bag: Annotated[Path, typer.Argument(help="A ROS 1 .bag, ROS 2 bag folder, .mcap or .db3.")],
+    out: Annotated[Path, typer.Option("--out", "-o", help="The TUM folder to write.")],
+    rgb_topic: Annotated[
+        str | None, typer.Option("--rgb-topic", help="Colour images (found by type if unset).")
+    ] = None,
+    depth_topic: Annotated[
+        str | None, typer.Option("--depth-topic", help="Depth registered to colour.")
+    ] = None,
+    info_topic: Annotated[
+        str | None, typer.Option("--info-topic", help="Colour camera's CameraInfo.")
+    ] = None,
+    poses: Annotated[
+        bool, typer.Option("--poses/--no-poses", help="The log's tf/odometry as poses.")
+    ] = True,
+) -> None:
+    """A robot log as a TUM folder every command reads: images, intrinsics, the log's poses."""
+    from mapping.rosbag import import_bag
+
+    done = import_bag(bag, out, rgb_topic, depth_topic, info_topic, with_poses=poses)
+    t = done.topics
     console.print(
-        f"outputs in {escape(str(out))}" + (f" and {escape(str(out / 'test'))}" if test else "")
+        f"{escape(str(out))}: {done.rgb_frames} colour ({escape(t.rgb)}), {done.depth_frames}"
+        f" depth ({escape(t.depth)}), intrinsics from {escape(str(t.info))}, "
+        + (f"{done.posed_frames} poses from tf/odometry" if done.posed_frames else "no poses")
     )
 
 

@@ -446,6 +446,9 @@ class FewshotConfig(Section):
     supervised: bool = Field(
         True, description="Train the supervised baseline (the same network, labels, cross-entropy)."
     )
+    supervised_shots: list[int] | None = Field(
+        None, description="k of the supervised baseline (null: every k of shots)."
+    )
     supervised_steps: int = Field(
         300, ge=1, description="Training steps of the supervised baseline."
     )
@@ -555,10 +558,11 @@ class SsodConfig(Section):
     bench: BenchConfig = Field(default_factory=BenchConfig)
 
 
-def load_config(path: Path | None = None) -> SsodConfig:
-    """The config in the YAML file ``path`` over the defaults (the defaults alone for None)."""
+def load_config(path: Path | None = None, base: dict | None = None) -> SsodConfig:
+    """The config in the YAML file ``path`` over ``base`` (a preset, such as ``DEMO_PRESET``)
+    over the defaults."""
     if path is None:
-        return SsodConfig()
+        return validated(base or {}, "preset")
     path = Path(path)
     try:
         data = yaml.safe_load(path.read_text()) or {}
@@ -576,7 +580,30 @@ def load_config(path: Path | None = None) -> SsodConfig:
     if not isinstance(data, dict):
         raise InputError(path, "config must be a mapping of sections")
     # A section whose lines are all commented out reads as null: it means "the defaults".
-    return validated({k: {} if v is None else v for k, v in data.items()}, path)
+    data = {k: {} if v is None else v for k, v in data.items()}
+    return validated(_merged(base or {}, data), path)
+
+
+def _merged(base: dict, over: dict) -> dict:
+    """``over`` on top of ``base``, nested mappings merged key by key."""
+    out = dict(base)
+    for key, value in over.items():
+        if isinstance(value, dict) and isinstance(out.get(key), dict):
+            out[key] = _merged(out[key], value)
+        else:
+            out[key] = value
+    return out
+
+
+# What ``ssod demo`` changes from the defaults so the whole pipeline fits in ten minutes on two
+# cores (the README's figure); a --config file goes over it. The house stays the default one.
+DEMO_PRESET: dict = {
+    # Each scan's grid capture: the robot looks around at every place, so it sees every
+    # instance; the tour sees a few rooms only.
+    "synth": {"captures": ["grid"]},
+    "perception": {"embedding": {"steps": 600, "lr_decay_every": 300}},
+    "fewshot": {"draws": 2, "supervised_shots": [1, 5], "supervised_steps": 100},
+}
 
 
 def validated(data: dict, source: str | Path = "<config>") -> SsodConfig:

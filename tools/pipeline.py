@@ -23,6 +23,7 @@ from pathlib import Path
 from mapping import imageio
 from mapping.errors import InputError
 from tools.config import SsodConfig
+from tools.runs import lookup
 
 Progress = Callable[..., None]
 STAGES_JSON = "stages.json"
@@ -122,6 +123,13 @@ def _moved(out, sequences, config, resume, progress):
     return moved(out, out / TEST, config)
 
 
+def _report(out, sequences, config, resume, progress):
+    from tools.report import write_report
+
+    write_report(out, config)
+    return {}
+
+
 READER = ("reader",)
 MAPPING = ("mapping",)
 PROPOSALS = ("perception.proposals",)
@@ -156,10 +164,14 @@ EXPORT_STAGES = (
 
 
 def stages_for(with_test: bool, fewshot: bool) -> list[Stage]:
-    """The stages of a run, in the order they run."""
+    """The stages of a run, in the order they run; the report last, after all of them."""
     if not with_test:
-        return [*TRAIN_STAGES, EXPORT_STAGES[0]]
-    return [*TRAIN_STAGES, *TEST_STAGES, *([FEWSHOT_STAGE] if fewshot else []), *EXPORT_STAGES]
+        stages = [*TRAIN_STAGES, EXPORT_STAGES[0]]
+    else:
+        stages = [*TRAIN_STAGES, *TEST_STAGES, *([FEWSHOT_STAGE] if fewshot else []),
+                  *EXPORT_STAGES]  # fmt: skip
+    report = Stage("report", ("reader",), tuple(s.name for s in stages), ("report.html",), _report)
+    return [*stages, report]
 
 
 def stage_names(with_test: bool = True) -> list[str]:
@@ -228,7 +240,7 @@ def stage_key(stage: Stage, dumped: dict, sequences: dict, keys: dict[str, str])
     sequences, and the keys of the stages it reads."""
     document = {
         "stage": stage.name,
-        "sections": {dotted: _get(dumped, dotted) for dotted in stage.sections},
+        "sections": {dotted: lookup(dumped, dotted) for dotted in stage.sections},
         "sequences": {k: str(Path(v).resolve()) for k, v in sequences.items()},
         "after": [keys[a] for a in stage.after if a in keys],
     }
@@ -259,42 +271,35 @@ def headline(metrics: dict) -> list[tuple[str, object]]:
     (no annotations, no test scan) left out."""
     train, test = metrics.get("train", {}), metrics.get("test", {})
     rows = [
-        ("ATE RMSE m (train scan)", _get(train, "mapping.ate_rmse_m")),
-        ("association precision", _get(train, "association.precision")),
-        ("association recall", _get(train, "association.recall")),
-        ("discovery precision", _get(train, "discovery.precision")),
-        ("discovery recall", _get(train, "discovery.recall")),
-        ("discovery clusters", _get(train, "discovery.clusters")),
+        ("ATE RMSE m (train scan)", lookup(train, "mapping.ate_rmse_m")),
+        ("association precision", lookup(train, "association.precision")),
+        ("association recall", lookup(train, "association.recall")),
+        ("discovery precision", lookup(train, "discovery.precision")),
+        ("discovery recall", lookup(train, "discovery.recall")),
+        ("discovery precision, all instances", lookup(train, "discovery.precision_all_instances")),
+        ("discovery recall, all instances", lookup(train, "discovery.recall_all_instances")),
+        ("discovery clusters", lookup(train, "discovery.clusters")),
     ]
     for k in ("k1", "k3", "k5", "k10"):
         rows += [
-            (f"SSOD-Dist mAP@0.5 {k}", _get(test, f"ssod_dist.map50.{k}")),
-            (f"supervised baseline {k}", _get(test, f"baseline.supervised.map50.{k}")),
-            (f"untrained NN {k}", _get(test, f"baseline.untrained.map50.{k}")),
+            (f"SSOD-Dist mAP@0.5 {k}", lookup(test, f"ssod_dist.map50.{k}")),
+            (f"supervised baseline {k}", lookup(test, f"baseline.supervised.map50.{k}")),
+            (f"untrained NN {k}", lookup(test, f"baseline.untrained.map50.{k}")),
         ]
-    found, seen = _get(train, "objects.instances_found"), _get(train, "objects.instances_seen8")
+    found, seen = lookup(train, "objects.instances_found"), lookup(train, "objects.instances_seen8")
     rows += [
-        ("SSOD-Cluster mAP@0.5", _get(test, "ssod_cluster.map50")),
-        ("SSOD-Cluster labels spent", _get(test, "ssod_cluster.labels_spent")),
-        ("objects (train scan)", _get(train, "objects.count")),
+        ("SSOD-Cluster mAP@0.5", lookup(test, "ssod_cluster.map50")),
+        ("SSOD-Cluster labels spent", lookup(test, "ssod_cluster.labels_spent")),
+        ("objects (train scan)", lookup(train, "objects.count")),
         ("instances seen in >= 8 frames found", f"{found} / {seen}" if seen else None),
-        ("object centroid error, median m", _get(train, "objects.centroid_err_m_median")),
+        ("object centroid error, median m", lookup(train, "objects.centroid_err_m_median")),
         ("moved: precision / recall", _pair(test, "moved.precision", "moved.recall")),
     ]
     return [(name, value) for name, value in rows if value is not None]
 
 
-def _get(metrics: dict, dotted: str):
-    value = metrics
-    for part in dotted.split("."):
-        if not isinstance(value, dict) or part not in value:
-            return None
-        value = value[part]
-    return value
-
-
 def _pair(metrics: dict, a: str, b: str) -> str | None:
-    x, y = _get(metrics, a), _get(metrics, b)
+    x, y = lookup(metrics, a), lookup(metrics, b)
     if x is None and y is None:
         return None
     return " / ".join("-" if v is None else f"{v:.3f}" for v in (x, y))

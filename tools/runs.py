@@ -70,6 +70,16 @@ def read_metrics(run: Path) -> dict:
     return metrics
 
 
+def lookup(metrics: dict, dotted: str):
+    """The value at ``dotted`` (``section.key...``) in nested ``metrics``, None where absent."""
+    value = metrics
+    for part in dotted.split("."):
+        if not isinstance(value, dict) or part not in value:
+            return None
+        value = value[part]
+    return value
+
+
 def merge_metrics(run: Path, **sections: dict) -> dict:
     """``metrics.json`` with ``sections`` replaced, written back atomically."""
     metrics = read_metrics(run)

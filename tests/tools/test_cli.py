@@ -56,7 +56,7 @@ def test_help_shows_the_examples_unwrapped(ssod):
         assert command in out
     assert "Examples:" in out
     lines = out.splitlines()
-    assert any("ssod demo" in s and "generated and summarised" in s for s in lines), out
+    assert any("ssod demo" in s and "every stage, report.html" in s for s in lines), out
     assert any("ssod info rgbd_dataset_freiburg1_desk" in s and "--cy 255.3" in s for s in lines)
 
 
@@ -225,31 +225,44 @@ def test_interrupted_synth_leaves_no_folder(ssod, monkeypatch, tmp_path, tiny_ya
 # --- demo ----------------------------------------------------------------------------------
 
 
-def test_demo_reuses_its_world(ssod, tmp_path, tiny_yaml):
+@pytest.fixture
+def demo_yaml(tmp_path) -> Path:
+    """The perception tests' two-scan world and the quick pipeline settings, over the demo
+    preset."""
+    from tests.conftest import perception_synth_config
+    from tests.tools.test_pipeline import QUICK
+
+    synth = perception_synth_config().model_dump(mode="json")
+    path = tmp_path / "demo.yaml"
+    path.write_text(QUICK + yaml.safe_dump({"synth": synth}))
+    return path
+
+
+def test_demo_runs_every_stage_on_its_world_then_reuses_it(ssod, tmp_path, demo_yaml):
     out_dir = tmp_path / "demo"
-    code, out, _ = ssod("--config", tiny_yaml, "demo", "--out", out_dir)
-    assert code == 0
-    assert (out_dir / "world.json").is_file()
-    assert "already holds" not in flat(out)
-    stamp = (out_dir / "world.json").stat().st_mtime_ns
+    code, out, err = ssod("--config", demo_yaml, "demo", "--out", out_dir)
+    assert code == 0, err
+    assert (out_dir / "world" / "world.json").is_file()
+    assert (out_dir / "run" / "report.html").is_file()
+    assert (out_dir / "run" / "test" / "fewshot" / "coco_gt.json").is_file()
+    text = flat(out)
+    assert "ATE RMSE" in text and "SSOD-Dist mAP@0.5 k1" in text and "report.html" in text
+    stamp = (out_dir / "world" / "world.json").stat().st_mtime_ns
 
-    code, out, _ = ssod("--config", tiny_yaml, "demo", "--out", out_dir)
-    assert code == 0
-    assert "already holds this world" in flat(out)
-    assert "grid_1" in out
-    assert (out_dir / "world.json").stat().st_mtime_ns == stamp
+    code, out, _ = ssod("--config", demo_yaml, "demo", "--out", out_dir)
+    assert code == 0 and "up to date" in out and " ran " not in out
+    assert (out_dir / "world" / "world.json").stat().st_mtime_ns == stamp
 
 
-def test_demo_with_other_settings_refuses_the_folder(ssod, tmp_path, tiny_yaml):
+def test_demo_refuses_a_folder_holding_something_else(ssod, tmp_path, tiny_yaml, demo_yaml):
     out_dir = tmp_path / "demo"
-    assert ssod("--config", tiny_yaml, "demo", "--out", out_dir)[0] == 0
-    other = tmp_path / "other.yaml"
-    data = yaml.safe_load(tiny_yaml.read_text())
-    data["synth"]["seed"] = 6
-    other.write_text(yaml.safe_dump(data))
-    code, _, err = ssod("--config", other, "demo", "--out", out_dir)
+    (out_dir / "world").mkdir(parents=True)
+    (out_dir / "world" / "something").write_text("not a world")
+    code, _, err = ssod("--config", demo_yaml, "demo", "--out", out_dir)
     assert code == 2
     assert "already exists" in one_line(err)
+    code, _, err = ssod("--config", tiny_yaml, "demo", "--out", tmp_path / "d2")
+    assert code == 2 and "needs two scans" in one_line(err)  # tiny_yaml has one scan
 
 
 # --- info ----------------------------------------------------------------------------------
@@ -354,3 +367,21 @@ def test_console_script(tmp_path):
     )
     assert done.returncode == 0, done.stderr
     assert "ssod synth --out" in done.stdout
+
+
+def test_import_makes_a_robot_log_a_folder_every_command_reads(tmp_path, ssod):
+    from rosbags.typesys import Stores
+
+    from tests.mapping.test_rosbag import FRAMES, Messages, _write_ros1
+
+    bag = tmp_path / "log.bag"
+    _write_ros1(bag, Messages(Stores.ROS1_NOETIC))
+    code, _, err = ssod("info", bag)
+    assert code == 2 and "ssod import" in one_line(err)
+    code, stdout, err = ssod("import", bag, "--out", tmp_path / "seq")
+    assert code == 0, err
+    assert f"{FRAMES} colour (/camera/color/image_raw)" in stdout
+    code, stdout, err = ssod("info", tmp_path / "seq")
+    assert code == 0 and "tum" in stdout, err
+    code, _, err = ssod("import", bag, "--out", tmp_path / "seq")  # never over what exists
+    assert code == 2 and "not empty" in one_line(err)

@@ -3,10 +3,14 @@
 from __future__ import annotations
 
 import json
+import re
+from pathlib import Path
 
 import pytest
 
 from tools.pipeline import STAGES_JSON, stage_names
+from tools.report import report_metrics
+from tools.runs import lookup
 
 QUICK = (
     "perception:\n"
@@ -70,7 +74,8 @@ def test_a_rerun_skips_what_is_up_to_date_and_redoes_what_changed(first_run, sso
     code, stdout, err = ssod("-c", changed, *args[2:])
     assert code == 0, err
     ran = {name for name, status in _statuses(stdout).items() if status == "ran"}
-    assert ran == {"discover", "discover_test", "fewshot", "export", "export_test", "moved"}
+    assert ran == {"discover", "discover_test", "fewshot", "export", "export_test", "moved",
+                   "report"}  # fmt: skip
     # --from redoes that stage and every later one.
     code, stdout, err = ssod("-c", changed, *args[2:], "--from", "embed_test")
     ran = [name for name, status in _statuses(stdout).items() if status == "ran"]
@@ -90,3 +95,47 @@ def test_a_stage_cut_off_runs_again(first_run, ssod):
     statuses = _statuses(stdout)
     assert code == 0 and statuses["export"] == "ran" and statuses["discover"] == "up to date"
     assert (run / "objects.json").is_file()
+
+
+def _held_to_its_files(folder: Path) -> tuple[list[str], list[tuple[str, str, str]]]:
+    """The page's images and its numbers, each image checked to be a PNG on disk and each
+    number to be its metrics file's value."""
+    page = (folder / "report.html").read_text()
+    images = re.findall(r"<img src='([^']+)'", page)
+    for image in images:
+        assert (folder / image).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n", image
+    scopes = report_metrics(folder)
+    cells = re.findall(r"data-metric='(\w+)/([\w.]+)'>([^<]*)<", page)
+    for scope, dotted, text in cells:
+        value = lookup(scopes[scope], dotted)
+        assert value is not None and float(text) == pytest.approx(value, abs=5e-4), dotted
+    return images, cells
+
+
+def test_the_report_shows_the_runs_figures_and_its_numbers(first_run):
+    _, _, run, _ = first_run
+    images, cells = _held_to_its_files(run)
+    assert {"trajectory.png", "training_curve.png", "cluster_montage.png", "report/map_top.png",
+            "report/pairs.png", "test/fewshot/fewshot_map.png"} <= set(images)  # fmt: skip
+    assert any(i.startswith("objects/object_") for i in images)  # the object table's crops
+    shown = {(scope, dotted) for scope, dotted, _ in cells}
+    assert {("train", "association.precision"), ("train", "discovery.recall"),
+            ("test", "ssod_dist.map50.k1"), ("train", "objects.count")} <= shown  # fmt: skip
+
+
+def test_compare_sets_ground_truth_and_estimated_poses_side_by_side(first_run, ssod):
+    root, cfg, _, _ = first_run
+    world = Path(json.loads((first_run[2] / "run.json").read_text())["sequence"])
+    out = root / "compare"
+    code, stdout, err = ssod("-c", cfg, "compare", world, "--out", out)
+    assert code == 0, err
+    record = json.loads((out / "compare.json").read_text())
+    assert record["sources"] == ["gt", "estimate"]
+    gt, estimate = (record["figures"][s] for s in record["sources"])
+    assert gt["ate_rmse_m"] == pytest.approx(0.0, abs=1e-9) and estimate["ate_rmse_m"] > 0
+    assert gt["association_precision"] is not None and estimate["objects"] is not None
+    images, cells = _held_to_its_files(out)
+    assert "estimate/trajectory.png" in images and len(cells) >= 2 * 6
+    assert "poses compared" in stdout
+    for source in record["sources"]:
+        assert (out / source / "report.html").is_file()

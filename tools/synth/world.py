@@ -10,7 +10,7 @@ interrupted run leaves no half world under the final name.
 from __future__ import annotations
 
 import json
-import shutil
+import os
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -21,7 +21,6 @@ import numpy as np
 from mapping import imageio
 from mapping.annotations import INSTANCE_BOXES
 from mapping.camera import CameraModel
-from mapping.errors import InputError
 from mapping.frame import Intrinsics
 from mapping.geometry import min_box_size_px
 from tools.config import SynthConfig
@@ -143,41 +142,77 @@ def build_world(cfg: SynthConfig) -> World:
 
 
 def generate_world(
-    out: Path, cfg: SynthConfig, progress: Callable[[str, int, int], None] | None = None
+    out: Path,
+    cfg: SynthConfig,
+    progress: Callable[[str, int, int], None] | None = None,
+    workers: int | None = None,
 ) -> WorldSummary:
-    """Render and write the world of ``cfg`` into ``out`` (which must not exist or be empty)."""
-    out = Path(out)
-    if out.exists() and (not out.is_dir() or any(out.iterdir())):
-        raise InputError(out, "already exists and is not empty; choose another --out or remove it")
-    partial = out.with_name(f".{out.name}.partial")
-    if partial.exists():
-        shutil.rmtree(partial)
-    partial.mkdir(parents=True)
-    try:
+    """Render and write the world of ``cfg`` into ``out`` (which must not exist or be empty).
+
+    The scans render in ``workers`` processes (default: one per scan, at most one per core);
+    each scan's scenes are rendered in order by one process, so the files are the same bytes
+    whatever the number of workers."""
+    with imageio.folder_written_whole(Path(out), "--out or remove it") as partial:
         world = build_world(cfg)
-        summary = WorldSummary(out, cfg.seed, len(world.house.rooms), world.instances)
-        camera = camera_model(cfg)
-        for scan in range(1, cfg.scans + 1):
-            renderer = world.renderer(scan)
-            for kind in cfg.captures:
-                name = f"{kind}_{scan}"
-                capture = world.capture(scan, kind)
-                started = time.perf_counter()
-                scene = _render_scene(
-                    partial / name, world, renderer, camera, capture, scan, progress
-                )
-                summary.scenes.append(
-                    SceneSummary(name, kind, scan, *scene, time.perf_counter() - started)
-                )
+        summary = WorldSummary(Path(out), cfg.seed, len(world.house.rooms), world.instances)
+        scans = list(range(1, cfg.scans + 1))
+        if workers is None:
+            workers = min(len(scans), os.cpu_count() or 1)
+        if workers > 1 and len(scans) > 1:
+            by_scan = _render_scans_in_parallel(world, partial, scans, workers, progress)
+        else:
+            by_scan = [_render_scan(world, partial, scan, progress) for scan in scans]
+        summary.scenes.extend(scene for scenes in by_scan for scene in scenes)
         _write_world_files(partial, world, summary)
-    except BaseException:
-        # A failed or interrupted run (Ctrl-C included) leaves no half world behind at all.
-        shutil.rmtree(partial, ignore_errors=True)
-        raise
-    if out.exists():
-        out.rmdir()
-    partial.rename(out)
     return summary
+
+
+def _render_scan(world: World, partial: Path, scan: int, progress) -> list[SceneSummary]:
+    """Every capture of one scan, in the configured order, by one renderer."""
+    renderer, camera, scenes = world.renderer(scan), camera_model(world.cfg), []
+    for kind in world.cfg.captures:
+        name = f"{kind}_{scan}"
+        capture = world.capture(scan, kind)
+        started = time.perf_counter()
+        scene = _render_scene(partial / name, world, renderer, camera, capture, scan, progress)
+        scenes.append(SceneSummary(name, kind, scan, *scene, time.perf_counter() - started))
+    return scenes
+
+
+# The world a forked rendering process inherits, and the queue its progress goes back by.
+_FORKED: dict = {}
+
+
+def _render_forked(scan: int) -> list[SceneSummary]:
+    queue = _FORKED["queue"]
+    return _render_scan(_FORKED["world"], _FORKED["partial"], scan,
+                        lambda name, done, total: queue.put((name, done, total)))  # fmt: skip
+
+
+def _render_scans_in_parallel(world: World, partial: Path, scans: list[int], workers: int,
+                              progress) -> list[list[SceneSummary]]:  # fmt: skip
+    """``_render_scan`` of each scan in forked processes; progress relayed from them."""
+    import multiprocessing
+    import queue as queues
+
+    context = multiprocessing.get_context("fork")  # the world is inherited, not pickled
+    channel = context.Queue()
+    _FORKED.update(world=world, partial=partial, queue=channel)
+    pool = context.Pool(workers)
+    try:
+        pending = pool.map_async(_render_forked, scans)
+        while not pending.ready() or not channel.empty():
+            try:
+                name, done, total = channel.get(timeout=0.2)
+            except queues.Empty:
+                continue
+            if progress:
+                progress(name, done, total)
+        return pending.get()
+    finally:
+        pool.terminate()
+        pool.join()
+        _FORKED.clear()
 
 
 def _render_scene(folder, world: World, renderer, camera, capture: Capture, scan, progress):

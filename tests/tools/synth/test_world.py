@@ -98,10 +98,13 @@ def _digest(folder):
     return h.hexdigest()
 
 
-def test_generation_is_deterministic(tmp_path, tiny_world):
+def test_generation_is_deterministic_whatever_the_workers(tmp_path, tiny_world):
     cfg = tiny_synth_config()
-    generate_world(tmp_path / "again", cfg)
+    ticks = []
+    generate_world(tmp_path / "again", cfg, progress=lambda *a: ticks.append(a), workers=1)
     assert _digest(tmp_path / "again") == _digest(tiny_world)
+    # The fixture's world rendered its two scans in two processes: the same bytes.
+    assert ("grid_2", cfg.grid.frames, cfg.grid.frames) in ticks
 
 
 def test_world_folder_holds_both_layouts_and_the_3d_truth(tiny_world):
