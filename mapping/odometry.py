@@ -16,6 +16,7 @@ as lost.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -150,15 +151,19 @@ def coarse_icp(
     init_T_target_source: np.ndarray,
     distances_m: tuple[float, ...] = (0.4, 0.2, 0.1),
     voxel_m: float = 0.04,
+    cloud_of: Callable[[PreparedFrame, float], o3d.geometry.PointCloud] | None = None,
 ) -> tuple[np.ndarray, float]:
     """Point-to-plane ICP of two prepared frames' depth, with shrinking correspondence gates.
 
     Returns ``T_target_source`` and its fitness (share of source points within 2 voxels).
+    ``cloud_of`` (default ``prepared_cloud``) lets a caller that registers one frame many times
+    make its cloud once.
 
     For loop candidates whose guess is tens of centimetres off, beyond what image alignment
     converges from; the result is a start for it, not an answer.
     """
-    src, tgt = prepared_cloud(source, voxel_m), prepared_cloud(target, voxel_m)
+    cloud_of = cloud_of or prepared_cloud
+    src, tgt = cloud_of(source, voxel_m), cloud_of(target, voxel_m)
     T = np.array(init_T_target_source, dtype=np.float64)
     reg = o3d.pipelines.registration
     if len(src.points) < 30 or len(tgt.points) < 30:

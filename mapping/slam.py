@@ -349,12 +349,14 @@ def estimate_grid_poses(
             progress(i + 1, len(seq))
     measured: dict[tuple[int, int], posegraph.PoseEdge] = {}
     sources: Counter = Counter()
+    clouds = _CloudCache()  # a frame takes part in several steps: its ICP cloud is made once
     for a, links in seq.adjacency.items():
         for link in links:
             key = (min(a, link.index), max(a, link.index))
             if key in measured:
                 continue
-            edge = _move_edge(policy, prepared, a, link.index, nominal_move(link.move), graph)
+            edge = _move_edge(policy, prepared, a, link.index, nominal_move(link.move), graph,
+                              clouds)  # fmt: skip
             sources["registered" if edge.kind == "odometry" else "nominal"] += 1
             measured[key] = edge
     seconds = {"odometry": time.perf_counter() - clock}
@@ -401,7 +403,21 @@ def _optimised(initial, edges, fixed: int | None, graph: GraphSettings, priors=N
     )
 
 
-def _move_edge(policy: OdometryPolicy, prepared, a: int, b: int, nominal, graph: GraphSettings):
+class _CloudCache:
+    """``prepared_cloud`` of each prepared frame, made on first use (a grid scan's frames)."""
+
+    def __init__(self) -> None:
+        self.clouds: dict[tuple[int, float], object] = {}
+
+    def __call__(self, frame: PreparedFrame, voxel_m: float):
+        key = (id(frame), voxel_m)
+        if key not in self.clouds:
+            self.clouds[key] = prepared_cloud(frame, voxel_m)
+        return self.clouds[key]
+
+
+def _move_edge(policy: OdometryPolicy, prepared, a: int, b: int, nominal, graph: GraphSettings,
+               clouds: _CloudCache | None = None):  # fmt: skip
     """The edge a -> b: registered from the nominal move, or the nominal move, loosely.
 
     A step's true length and direction are only roughly the nominal one (the nearest position
@@ -410,7 +426,9 @@ def _move_edge(policy: OdometryPolicy, prepared, a: int, b: int, nominal, graph:
     """
     is_turn = bool(np.allclose(nominal[:3, 3], 0.0))
     start, icp_fitness = (
-        (nominal, 1.0) if is_turn else coarse_icp(prepared[b], prepared[a], nominal)
+        (nominal, 1.0)
+        if is_turn
+        else coarse_icp(prepared[b], prepared[a], nominal, cloud_of=clouds)  # fmt: skip
     )
     best = _best_registration(policy, prepared[b], prepared[a], start)
     ok = (

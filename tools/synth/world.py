@@ -10,6 +10,7 @@ interrupted run leaves no half world under the final name.
 from __future__ import annotations
 
 import json
+import multiprocessing
 import os
 import time
 from collections.abc import Callable
@@ -158,7 +159,8 @@ def generate_world(
         scans = list(range(1, cfg.scans + 1))
         if workers is None:
             workers = min(len(scans), os.cpu_count() or 1)
-        if workers > 1 and len(scans) > 1:
+        # Forked workers inherit the built world; where there is no fork, one process renders.
+        if workers > 1 and len(scans) > 1 and "fork" in multiprocessing.get_all_start_methods():
             by_scan = _render_scans_in_parallel(world, partial, scans, workers, progress)
         else:
             by_scan = [_render_scan(world, partial, scan, progress) for scan in scans]
@@ -192,7 +194,6 @@ def _render_forked(scan: int) -> list[SceneSummary]:
 def _render_scans_in_parallel(world: World, partial: Path, scans: list[int], workers: int,
                               progress) -> list[list[SceneSummary]]:  # fmt: skip
     """``_render_scan`` of each scan in forked processes; progress relayed from them."""
-    import multiprocessing
     import queue as queues
 
     context = multiprocessing.get_context("fork")  # the world is inherited, not pickled
