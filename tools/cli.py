@@ -40,6 +40,7 @@ Examples:
   ssod run worlds/h7/grid_1 --test worlds/h7/grid_2 --out runs/h7   # the whole pipeline
   ssod compare worlds/h7/grid_1 --out runs/cmp   # ground-truth against estimated poses
   ssod import robot.bag --out seq/robot       # a ROS 1/2 bag or MCAP file as a TUM folder
+  ssod rerun runs/h7 --out h7.rrd             # a Rerun recording of a run
   ssod synth --out worlds/house7 --seed 7     # a world: two scans, robot tour + grid scan
   ssod info worlds/house7/grid_1              # what a sequence holds (AVD or TUM folder)
   ssod info rgbd_dataset_freiburg1_desk --fx 517.3 --fy 516.5 --cx 318.6 --cy 255.3
@@ -647,6 +648,20 @@ def import_command(
         f" depth ({escape(t.depth)}), intrinsics from {escape(str(t.info))}, "
         + (f"{done.posed_frames} poses from tf/odometry" if done.posed_frames else "no poses")
     )
+
+
+@app.command("rerun")
+def rerun_command(
+    run: Annotated[Path, typer.Argument(help="A run folder.")],
+    out: Annotated[Path, typer.Option("--out", "-o", help="The .rrd file to write.")],
+    every: Annotated[int, typer.Option("--every", min=1, help="Every n-th frame.")] = 1,
+) -> None:
+    """The run as a Rerun recording (frames, proposals, trajectory, map, objects); needs
+    pip install 'ssod[rerun]'; view it with `rerun FILE.rrd`."""
+    from tools.rerun_export import write_rrd
+
+    written = _run_stage(write_rrd, run, out, _config(), every=every)
+    console.print(f"wrote {escape(str(written))} ({written.stat().st_size / 1e6:.1f} MB)")
 
 
 @app.command("info")

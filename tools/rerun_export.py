@@ -1,0 +1,112 @@
+"""``ssod rerun RUN --out run.rrd``: a run as a Rerun recording, for interactive viewing.
+
+Optional (``pip install ssod[rerun]``). The recording holds, on the ``frame`` timeline, each
+frame's camera (pose and pinhole), its colour image (JPEG-encoded, so the file stays small) and
+its proposals as 2D boxes (each labelled with its cluster where the run has clusters); static,
+the camera trajectory, the fused map's points and the object map's boxes with their labels.
+World axes are the map frame's; camera axes OpenCV's (x right, y down, z forward).
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+from mapping.errors import InputError
+from tools.config import SsodConfig
+
+MAP_POINTS = 200_000
+
+
+def write_rrd(run: Path, out: Path, config: SsodConfig, every: int = 1, progress=None) -> Path:
+    """The run folder ``run`` as the Rerun recording ``out``; every ``every``-th frame."""
+    try:
+        import rerun as rr
+    except ImportError:
+        raise InputError(
+            run, "the Rerun export needs the rerun-sdk package: pip install 'ssod[rerun]'"
+        ) from None
+    from perception.table import PROPOSALS, ProposalTable
+    from tools.perception_stage import run_poses
+    from tools.runs import run_sequence
+
+    run, out = Path(run), Path(out)
+    seq = run_sequence(run, config)
+    _, poses = run_poses(run, seq, "run")
+    table = ProposalTable.read(run / PROPOSALS, len(seq)) if (run / PROPOSALS).is_file() else None
+    cluster = _cluster_of(run, table)
+    partial = out.with_name(f".{out.name}.partial")
+    rec = rr.RecordingStream("ssod", recording_id=run.resolve().name)
+    rec.save(partial)
+    try:
+        rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
+        _log_static(rec, rr, run, poses)
+        frames = range(0, len(seq), max(1, every))
+        for n, i in enumerate(frames):
+            rec.set_time("frame", sequence=i)
+            _log_frame(rec, rr, seq, i, poses[i], table, cluster)
+            if progress:
+                progress("rerun", n + 1, len(frames))
+        rec.flush()
+        rec.disconnect()
+    except BaseException:
+        partial.unlink(missing_ok=True)
+        raise
+    partial.replace(out)
+    return out
+
+
+def _cluster_of(run: Path, table) -> np.ndarray | None:
+    from tools.discovery_stage import CLUSTERS, read_cluster_labels
+
+    if table is None or not (run / CLUSTERS).is_file():
+        return None
+    return read_cluster_labels(run / CLUSTERS, len(table))
+
+
+def _log_static(rec, rr, run: Path, poses) -> None:
+    centres = np.array([p[:3, 3] for p in poses if p is not None])
+    if len(centres) > 1:
+        rec.log("world/trajectory", rr.LineStrips3D([centres]), static=True)
+    if (run / "map.ply").is_file():
+        import open3d as o3d
+
+        cloud = o3d.io.read_point_cloud(str(run / "map.ply"))
+        points, colours = np.asarray(cloud.points), np.asarray(cloud.colors)
+        pick = np.random.default_rng(0).permutation(len(points))[:MAP_POINTS]
+        rec.log("world/map", rr.Points3D(points[pick], colors=colours[pick] if len(colours)
+                                         else None, radii=0.005), static=True)  # fmt: skip
+    if (run / "objects.json").is_file():
+        objects = json.loads((run / "objects.json").read_text())["objects"]
+        if objects:
+            lo = np.array([o["aabb_min_m"] for o in objects])
+            hi = np.array([o["aabb_max_m"] for o in objects])
+            labels = [o["label"] or f"object {o['id']}" for o in objects]
+            rec.log("world/objects", rr.Boxes3D(mins=lo, sizes=hi - lo, labels=labels),
+                    static=True)  # fmt: skip
+
+
+def _log_frame(rec, rr, seq, i: int, T_world_cam, table, cluster) -> None:
+    import cv2
+
+    frame = seq.frame(i)
+    k = frame.intrinsics
+    camera = "world/camera"
+    if T_world_cam is not None:
+        rec.log(camera, rr.Transform3D(translation=T_world_cam[:3, 3], mat3x3=T_world_cam[:3, :3]))
+    rec.log(camera, rr.Pinhole(image_from_camera=k.K, resolution=[k.width, k.height],
+                               camera_xyz=rr.ViewCoordinates.RDF))  # fmt: skip
+    ok, jpg = cv2.imencode(".jpg", np.ascontiguousarray(frame.rgb[:, :, ::-1]))
+    if ok:
+        rec.log(f"{camera}/image", rr.EncodedImage(contents=jpg.tobytes(), media_type="image/jpeg"))
+    if table is not None:
+        ids = table.ids_of(i)
+        labels = None if cluster is None else [
+            "-" if cluster[j] < 0 else f"cluster {cluster[j]}" for j in ids
+        ]  # fmt: skip
+        boxes = rr.Boxes2D(
+            array=table.boxes_xyxy_px[ids], array_format=rr.Box2DFormat.XYXY, labels=labels
+        )
+        rec.log(f"{camera}/image/proposals", boxes)
