@@ -18,6 +18,10 @@ class InputError(Exception):
         where = f"{self.path}:{self.line}" if self.line is not None else f"{self.path}"
         return f"{where}: {self.problem}"
 
+    def __reduce__(self):
+        # Rebuilt from its parts when it crosses a process boundary (a rendering worker's).
+        return (InputError, (self.path, self.problem, self.line))
+
 
 class InputWarning(UserWarning):
     """Input ssod can go on with, but the user should hear about (a dropped duplicate, a gap)."""

@@ -93,9 +93,18 @@ def import_bag(
             with AnyReader(_bag_paths(bag), default_typestore=typestore) as reader:
                 topics = _topics(reader, bag, rgb_topic, depth_topic, info_topic, with_poses)
                 result = _write_tum(reader, bag, partial, topics)
-    except (AnyReaderError, OSError) as err:
+    except (AnyReaderError, *_reader_errors()) as err:
         raise InputError(bag, f"not a readable ROS bag or MCAP file ({err})") from None
     return BagImport(out, *result, topics)
+
+
+def _reader_errors() -> tuple[type[Exception], ...]:
+    """What rosbags raises on a damaged log, on opening it or on any message read later."""
+    from rosbags.rosbag1 import ReaderError as Ros1Error
+    from rosbags.rosbag2 import ReaderError as Ros2Error
+    from rosbags.serde import SerdeError
+
+    return (Ros1Error, Ros2Error, SerdeError)
 
 
 def _bag_paths(bag: Path) -> list[Path]:
@@ -178,7 +187,7 @@ def _write_tum(reader, bag: Path, folder: Path, topics: BagTopics) -> tuple[int,
             for t in msg.transforms:
                 tree.add(t.header.frame_id, t.child_frame_id, _stamp(t.header),
                          _T(t.transform.translation, t.transform.rotation),
-                         static=connection.topic == "/tf_static")  # fmt: skip
+                         static=connection.topic.endswith("tf_static"))  # fmt: skip
         elif connection.msgtype == ODOMETRY:
             tree.add(msg.header.frame_id, msg.child_frame_id, _stamp(msg.header),
                      _T(msg.pose.pose.position, msg.pose.pose.orientation))  # fmt: skip
@@ -241,7 +250,7 @@ def _colour(msg, bag: Path) -> np.ndarray:
     if encoding not in COLOUR_ENCODINGS:
         raise InputError(bag, f"colour encoding {msg.encoding!r} not supported (rgb8, bgr8, ...)")
     channels = len(COLOUR_ENCODINGS[encoding])
-    rows = np.frombuffer(bytes(msg.data), np.uint8).reshape(msg.height, msg.step)
+    rows = _rows(msg, channels, bag)
     pixels = rows[:, : msg.width * channels].reshape(msg.height, msg.width, channels)
     if channels == 1:
         return np.repeat(pixels, 3, axis=2)
@@ -254,6 +263,8 @@ def _depth_mm(msg, bag: Path) -> np.ndarray:
     import cv2
 
     if hasattr(msg, "format"):
+        if "32fc1" in msg.format.lower():  # inverse depth quantised into the PNG: not supported
+            raise InputError(bag, f"compressed depth {msg.format!r}: record 16UC1 depth")
         data = bytes(msg.data)
         start = data.find(b"\x89PNG")  # compressedDepth puts a 12-byte header before the PNG
         image = cv2.imdecode(np.frombuffer(data[max(start, 0) :], np.uint8), cv2.IMREAD_UNCHANGED)
@@ -265,12 +276,21 @@ def _depth_mm(msg, bag: Path) -> np.ndarray:
     if dtype is None:
         raise InputError(bag, f"depth encoding {msg.encoding!r} not supported (16UC1, 32FC1)")
     dtype = np.dtype(dtype).newbyteorder(">" if msg.is_bigendian else "<")
-    rows = np.frombuffer(bytes(msg.data), np.uint8).reshape(msg.height, msg.step)
+    rows = _rows(msg, dtype.itemsize, bag)
     values = rows[:, : msg.width * dtype.itemsize].copy().view(dtype).reshape(msg.height, msg.width)
     if encoding == "32fc1":  # metres; NaN = none
         metres = np.nan_to_num(values.astype(np.float64), nan=0.0, posinf=0.0, neginf=0.0)
         return np.clip(np.round(metres * DEPTH_FACTOR), 0, 65535).astype(np.uint16)
     return values.astype(np.uint16)
+
+
+def _rows(msg, bytes_per_pixel: int, bag: Path) -> np.ndarray:
+    """The Image message's data as (height, step) bytes, its size checked first."""
+    data = np.frombuffer(bytes(msg.data), np.uint8)
+    if msg.step < msg.width * bytes_per_pixel or len(data) < msg.height * msg.step:
+        raise InputError(bag, f"an image message of {msg.width}x{msg.height} ({msg.encoding}) "
+                              f"holds {len(data)} bytes at a row step of {msg.step}")  # fmt: skip
+    return data[: msg.height * msg.step].reshape(msg.height, msg.step)
 
 
 def _intrinsics_yaml(info, size: tuple[int, int], bag: Path) -> str:
@@ -282,12 +302,19 @@ def _intrinsics_yaml(info, size: tuple[int, int], bag: Path) -> str:
         raise InputError(bag, f"camera info is {info.width}x{info.height} but the colour "
                               f"images are {width}x{height}")  # fmt: skip
     d = [float(v) for v in _field(info, "d")]
-    model = DISTORTION_MODELS.get(info.distortion_model, "OPENCV") if any(d) else "PINHOLE"
+    model = "PINHOLE" if not any(d) else DISTORTION_MODELS.get(info.distortion_model)
+    if model is None:
+        raise InputError(bag, f"camera info: distortion model {info.distortion_model!r} is not"
+                              f" one of {', '.join(DISTORTION_MODELS)}")  # fmt: skip
+    if model == "OPENCV" and len(d) > 4 and d[4] != 0:  # plumb_bob's k3: OpenCV's 5-term form
+        model = "FULL_OPENCV"
     record = {"fx": float(k[0, 0]), "fy": float(k[1, 1]), "cx": float(k[0, 2]),
               "cy": float(k[1, 2]), "width": width, "height": height, "model": model,
               "depth_factor": DEPTH_FACTOR}  # fmt: skip
     if model != "PINHOLE":
-        record["distortion"] = d[:8] if model == "FULL_OPENCV" else d[:4]
+        record["distortion"] = (
+            (d[:8] if len(d) >= 8 else d[:5]) if model == "FULL_OPENCV" else d[:4]
+        )
     return yaml.safe_dump(record, sort_keys=False)
 
 

@@ -4,7 +4,9 @@ Optional (``pip install ssod[rerun]``). The recording holds, on the ``frame`` ti
 frame's camera (pose and pinhole), its colour image (JPEG-encoded, so the file stays small) and
 its proposals as 2D boxes (each labelled with its cluster where the run has clusters); static,
 the camera trajectory, the fused map's points and the object map's boxes with their labels.
-World axes are the map frame's; camera axes OpenCV's (x right, y down, z forward).
+World axes are the map frame's (which way is up depends on the pose source: estimated maps
+start at the first camera); camera axes OpenCV's (x right, y down, z forward). Frames
+without a pose are left out.
 """
 
 from __future__ import annotations
@@ -41,9 +43,9 @@ def write_rrd(run: Path, out: Path, config: SsodConfig, every: int = 1, progress
     rec = rr.RecordingStream("ssod", recording_id=run.resolve().name)
     rec.save(partial)
     try:
-        rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
         _log_static(rec, rr, run, poses)
-        frames = range(0, len(seq), max(1, every))
+        # A frame without a pose would show at the last posed frame's place: left out.
+        frames = [i for i in range(0, len(seq), max(1, every)) if poses[i] is not None]
         for n, i in enumerate(frames):
             rec.set_time("frame", sequence=i)
             _log_frame(rec, rr, seq, i, poses[i], table, cluster)
@@ -94,8 +96,7 @@ def _log_frame(rec, rr, seq, i: int, T_world_cam, table, cluster) -> None:
     frame = seq.frame(i)
     k = frame.intrinsics
     camera = "world/camera"
-    if T_world_cam is not None:
-        rec.log(camera, rr.Transform3D(translation=T_world_cam[:3, 3], mat3x3=T_world_cam[:3, :3]))
+    rec.log(camera, rr.Transform3D(translation=T_world_cam[:3, 3], mat3x3=T_world_cam[:3, :3]))
     rec.log(camera, rr.Pinhole(image_from_camera=k.K, resolution=[k.width, k.height],
                                camera_xyz=rr.ViewCoordinates.RDF))  # fmt: skip
     ok, jpg = cv2.imencode(".jpg", np.ascontiguousarray(frame.rgb[:, :, ::-1]))

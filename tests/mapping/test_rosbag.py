@@ -194,3 +194,39 @@ def test_bad_logs_are_one_clear_error_and_leave_nothing(tmp_path):
     with pytest.raises(InputError, match="broken.bag"):
         import_bag(broken, tmp_path / "c")
     assert sorted(p.name for p in tmp_path.iterdir()) == ["broken.bag", "log.bag"]
+
+
+def test_camera_info_distortion_becomes_the_matching_camera_model(tmp_path):
+    from types import SimpleNamespace
+
+    import yaml
+
+    from mapping.rosbag import _intrinsics_yaml
+
+    def info(model, d):
+        return SimpleNamespace(k=K, d=d, distortion_model=model, width=W, height=H)
+
+    def read(model, d):
+        return yaml.safe_load(_intrinsics_yaml(info(model, d), (H, W), tmp_path / "x.bag"))
+
+    assert read("plumb_bob", [0.0] * 5)["model"] == "PINHOLE"
+    assert read("plumb_bob", [0.1, -0.2, 0.001, 0.002, 0.0]) == {
+        "fx": 30.0, "fy": 31.0, "cx": 15.5, "cy": 11.5, "width": W, "height": H,
+        "model": "OPENCV", "depth_factor": 1000.0, "distortion": [0.1, -0.2, 0.001, 0.002],
+    }  # fmt: skip
+    with_k3 = read("plumb_bob", [0.1, -0.2, 0.001, 0.002, 0.05])
+    assert with_k3["model"] == "FULL_OPENCV" and with_k3["distortion"][4] == 0.05
+    assert read("equidistant", [0.1, 0.01, 0.0, 0.0])["model"] == "OPENCV_FISHEYE"
+    with pytest.raises(InputError, match="distortion model 'weird'"):
+        read("weird", [0.1])
+
+
+def test_an_image_message_shorter_than_its_size_is_a_clear_error(tmp_path):
+    from types import SimpleNamespace
+
+    from mapping.rosbag import _colour
+
+    msg = SimpleNamespace(encoding="rgb8", width=W, height=H, step=3 * W, is_bigendian=0,
+                          data=np.zeros(3 * W * H - 5, np.uint8))  # fmt: skip
+    with pytest.raises(InputError, match="holds 2299 bytes"):
+        _colour(msg, tmp_path / "x.bag")

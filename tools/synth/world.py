@@ -12,6 +12,7 @@ from __future__ import annotations
 import json
 import multiprocessing
 import os
+import signal
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -169,9 +170,14 @@ def generate_world(
     return summary
 
 
-def _render_scan(world: World, partial: Path, scan: int, progress) -> list[SceneSummary]:
-    """Every capture of one scan, in the configured order, by one renderer."""
+def _render_scan(
+    world: World, partial: Path, scan: int, progress, threads: int | None = None
+) -> list[SceneSummary]:
+    """Every capture of one scan, in the configured order, by one renderer (ray casting on
+    ``threads`` threads, default the config's)."""
     renderer, camera, scenes = world.renderer(scan), camera_model(world.cfg), []
+    if threads is not None:
+        renderer.nthreads = threads
     for kind in world.cfg.captures:
         name = f"{kind}_{scan}"
         capture = world.capture(scan, kind)
@@ -183,37 +189,69 @@ def _render_scan(world: World, partial: Path, scan: int, progress) -> list[Scene
 
 # The world a forked rendering process inherits, and the queue its progress goes back by.
 _FORKED: dict = {}
+_DONE = "done"
+
+
+def _ignore_interrupts() -> None:
+    # Ctrl-C reaches the whole process group: the parent alone handles it (in one line) and
+    # stops the workers.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
 
 
 def _render_forked(scan: int) -> list[SceneSummary]:
-    queue = _FORKED["queue"]
-    return _render_scan(_FORKED["world"], _FORKED["partial"], scan,
-                        lambda name, done, total: queue.put((name, done, total)))  # fmt: skip
+    queue, world = _FORKED["queue"], _FORKED["world"]
+    try:
+        return _render_scan(world, _FORKED["partial"], scan,
+                            lambda name, done, total: queue.put((name, done, total)),
+                            threads=_FORKED["threads"])  # fmt: skip
+    finally:
+        queue.put((_DONE, scan, 0))
 
 
 def _render_scans_in_parallel(world: World, partial: Path, scans: list[int], workers: int,
                               progress) -> list[list[SceneSummary]]:  # fmt: skip
-    """``_render_scan`` of each scan in forked processes; progress relayed from them."""
+    """``_render_scan`` of each scan in forked processes (the cores shared among them);
+    progress relayed from them until each has said it is done; a worker's error, or its
+    death, is raised here."""
     import queue as queues
+    from concurrent.futures import ProcessPoolExecutor
 
     context = multiprocessing.get_context("fork")  # the world is inherited, not pickled
     channel = context.Queue()
-    _FORKED.update(world=world, partial=partial, queue=channel)
-    pool = context.Pool(workers)
+    threads = world.cfg.render_threads or max(1, (os.cpu_count() or 1) // workers)
+    _FORKED.update(world=world, partial=partial, queue=channel, threads=threads)
+    pool = ProcessPoolExecutor(workers, mp_context=context, initializer=_ignore_interrupts)
     try:
-        pending = pool.map_async(_render_forked, scans)
-        while not pending.ready() or not channel.empty():
+        futures = [pool.submit(_render_forked, scan) for scan in scans]
+        finished = 0
+        while finished < len(scans):
             try:
-                name, done, total = channel.get(timeout=0.2)
+                name, done, total = channel.get(timeout=0.5)
             except queues.Empty:
+                # A worker that failed or died sends nothing more: its future says so.
+                failed = [f for f in futures if f.done() and f.exception() is not None]
+                if failed:
+                    raise failed[0].exception() from None
                 continue
-            if progress:
+            if name == _DONE:
+                finished += 1
+            elif progress:
                 progress(name, done, total)
-        return pending.get()
+        return [f.result() for f in futures]
+    except BaseException:
+        _stop_workers(pool)  # the other scans are of no use now: don't wait for them
+        raise
     finally:
-        pool.terminate()
-        pool.join()
+        pool.shutdown(wait=True, cancel_futures=True)
         _FORKED.clear()
+
+
+def _stop_workers(pool) -> None:
+    if hasattr(pool, "terminate_workers"):  # Python 3.14
+        pool.terminate_workers()
+        return
+    for process in list((getattr(pool, "_processes", None) or {}).values()):
+        process.terminate()
 
 
 def _render_scene(folder, world: World, renderer, camera, capture: Capture, scan, progress):

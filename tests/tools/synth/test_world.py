@@ -136,3 +136,20 @@ def test_world_folder_holds_both_layouts_and_the_3d_truth(tiny_world):
 def test_load_summary_only_for_the_same_config(tiny_world):
     assert load_summary(tiny_world, tiny_synth_config()) is not None
     assert load_summary(tiny_world, tiny_synth_config(seed=6)) is None
+
+
+def test_a_failing_render_worker_fails_the_world_and_leaves_nothing(tmp_path, monkeypatch):
+    from mapping.errors import InputError
+    from tools.synth import world as world_module
+
+    real = world_module._render_scan
+
+    def broken(world, partial, scan, progress, threads=None):
+        if scan == 2:
+            raise InputError(partial / f"grid_{scan}", "broken scan")
+        return real(world, partial, scan, progress, threads)
+
+    monkeypatch.setattr(world_module, "_render_scan", broken)  # forked workers inherit it
+    with pytest.raises(InputError, match="broken scan"):
+        generate_world(tmp_path / "w", tiny_synth_config(captures=["grid"]), workers=2)
+    assert list(tmp_path.iterdir()) == []
