@@ -26,7 +26,7 @@ import yaml
 
 from mapping import imageio
 from mapping.errors import InputError
-from mapping.geometry import T_from_xyz_quat_xyzw
+from mapping.geometry import T_from_xyz_quat_xyzw, interpolate_poses
 
 IMAGE = "sensor_msgs/msg/Image"
 COMPRESSED = "sensor_msgs/msg/CompressedImage"
@@ -36,7 +36,8 @@ TF = "tf2_msgs/msg/TFMessage"
 COLOUR_ENCODINGS = {"rgb8": "RGB", "bgr8": "BGR", "rgba8": "RGBA", "bgra8": "BGRA", "mono8": "L"}
 DEPTH_ENCODINGS = ("16uc1", "mono16", "32fc1")
 DEPTH_FACTOR = 1000.0  # depth PNGs in millimetres
-POSE_TOLERANCE_S = 0.1
+POSE_TOLERANCE_S = 0.1  # a link's stamp may lie this far outside its range
+MAX_GAP_S = 1.0  # links are interpolated across gaps of at most this
 # ROS distortion models as ssod's camera models (mapping/camera.py).
 DISTORTION_MODELS = {"plumb_bob": "OPENCV", "rational_polynomial": "FULL_OPENCV",
                      "equidistant": "OPENCV_FISHEYE"}  # fmt: skip
@@ -324,12 +325,11 @@ def _field(msg, name: str):
 
 
 def _write_poses(folder: Path, tree: TransformTree, frame: str | None, times: list[float]) -> int:
-    rows = []
-    for t in times:
-        T = tree.pose(frame, t) if frame else None
-        if T is not None:
-            from scipy.spatial.transform import Rotation
+    from scipy.spatial.transform import Rotation
 
+    rows = []
+    for t, T in zip(times, tree.poses(frame, np.asarray(times)) if frame else []):
+        if T is not None:
             q = Rotation.from_matrix(T[:3, :3]).as_quat()
             rows.append(f"{t:.6f} " + " ".join(f"{v:.9f}" for v in (*T[:3, 3], *q)) + "\n")
     if rows:
@@ -342,8 +342,10 @@ def _write_poses(folder: Path, tree: TransformTree, frame: str | None, times: li
 @dataclass
 class TransformTree:
     """A tf tree: each child frame's parent and its ``T_parent_child`` over time (static
-    ones for all time); ``pose(frame, t)`` is the frame in the tree's root at time ``t``, each
-    moving edge taken at its stamp nearest ``t`` (within ``POSE_TOLERANCE_S``)."""
+    ones for all time). ``poses(frame, times)`` is the frame in the tree's root at each time:
+    each moving link interpolated between its stamps on either side (linear in position,
+    spherical in rotation) where they are at most ``MAX_GAP_S`` apart, or taken at its nearest
+    stamp within ``POSE_TOLERANCE_S`` just outside its range; else no pose."""
 
     parent: dict[str, str] = field(default_factory=dict)
     static: dict[str, np.ndarray] = field(default_factory=dict)
@@ -372,24 +374,34 @@ class TransformTree:
             frame = self.parent[child]
         return frame
 
-    def pose(self, frame: str, t: float) -> np.ndarray | None:
+    def poses(self, frame: str, times: np.ndarray) -> list[np.ndarray | None]:
+        """``T_root_frame`` at each of ``times`` (s), None where a link has no pose then."""
+        out: list[np.ndarray | None] = [np.eye(4) for _ in times]
         links = list(self.chain(frame))
         if not links:
-            return None
-        T = np.eye(4)
+            return [None] * len(times)
         for child in links:
-            edge = self.static.get(child)
-            if edge is None:
-                edge = self._nearest(child, t)
-                if edge is None:
-                    return None
-            T = edge @ T
-        return T
+            edges = [self.static[child]] * len(times) if child in self.static else (
+                self._link_at(child, times))  # fmt: skip
+            out = [None if T is None or e is None else e @ T for T, e in zip(out, edges)]
+        return out
 
-    def _nearest(self, child: str, t: float) -> np.ndarray | None:
+    def _link_at(self, child: str, query: np.ndarray) -> list[np.ndarray | None]:
         times, poses = self.moving.get(child, ([], []))
         if not times:
-            return None
-        order = np.asarray(times)
-        i = int(np.argmin(np.abs(order - t)))
-        return poses[i] if abs(order[i] - t) <= POSE_TOLERANCE_S else None
+            return [None] * len(query)
+        order = np.argsort(times, kind="stable")
+        t = np.asarray(times)[order]
+        keep = np.append(np.diff(t) > 0, True)  # one sample per stamp: the last one sent
+        t, T = t[keep], np.stack([poses[i] for i in order])[keep]
+        inside = interpolate_poses(t, T, query)
+        after = np.clip(np.searchsorted(t, query), 1, len(t) - 1) if len(t) > 1 else None
+        out = []
+        for k, q in enumerate(query):
+            if inside[k] is not None:
+                gap = t[after[k]] - t[after[k] - 1] if after is not None else 0.0
+                out.append(inside[k] if gap <= MAX_GAP_S else None)
+                continue
+            near = int(np.argmin(np.abs(t - q)))
+            out.append(T[near] if abs(t[near] - q) <= POSE_TOLERANCE_S else None)
+        return out

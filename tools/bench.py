@@ -170,7 +170,79 @@ def run_bench(config: SsodConfig, progress=None) -> dict:
     out = Path(config.bench.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     imageio.atomic_write_text(out, json.dumps(results, indent=2))
+    imageio.atomic_write_text(out.with_name(RESULTS_MD), results_markdown(results))
     return results
+
+
+RESULTS_MD = "RESULTS.md"
+# The tables of RESULTS.md, in the paper's order, each the figures whose names start so.
+SECTIONS = (
+    ("Mapping (poses and the fused map)", ("map_", "grid_", "baseline_")),
+    ("Proposals and association (the paper's Table 2)", ("proposals_", "association_")),
+    ("The embedding", ("embedding_",)),
+    ("Discovery (the paper's Table 3)", ("discovery_", "objects_discovery")),
+    (
+        "Few-shot detection, mAP@0.5 (the paper's Tables 4-5)",
+        ("ssod_", "supervised_", "untrained_"),
+    ),
+    ("The object map and what moved", ("objects_", "moved_")),
+    ("Rendering, reading and mean-shift", ("render_", "generate_", "read_", "meanshift_")),
+)
+
+
+def results_markdown(results: dict) -> str:
+    """``RESULTS.md``: the results' scalar figures as tables by stage, one column per world,
+    each with its target and whether every world met it."""
+    worlds = results["worlds"]
+    lines = [
+        "# ssod benchmark results",
+        "",
+        "Synthetic houses generated from the seeds below (never tuned on), not the Active Vision",
+        "Dataset: the figures are laid out like the paper's tables, but the data differ, so they",
+        "are not the paper's numbers. Written by `ssod bench` with `results.json` beside it.",
+        "",
+        f"Machine: {results.get('machine', {})}",
+    ]
+    head = ["figure", *[_column(w["seed"]) for w in worlds], "target", "met"]
+    shown: set[str] = set()
+    for title, prefixes in SECTIONS:
+        keys = [k for k in _scalar_keys(worlds) if k.startswith(prefixes) and k not in shown]
+        if not keys:
+            continue
+        shown.update(keys)
+        lines += ["", f"## {title}", "", "| " + " | ".join(head) + " |",
+                  "|" + " --- |" * len(head)]  # fmt: skip
+        for key in keys:
+            rule = TARGETS.get(key.split(".")[0])
+            verdicts = [target_met(key, w.get(key)) for w in worlds]
+            verdicts = [v for v in verdicts if v is not None]
+            met = all(verdicts) if verdicts else None
+            cells = [_cell(w.get(key)) for w in worlds]
+            target = f"{rule[0]} {rule[1]}" if rule else ""
+            verdict = "" if met is None else ("yes" if met else "**no**")
+            lines.append("| " + " | ".join([f"`{key}`", *cells, target, verdict]) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def _column(seed) -> str:
+    return "all worlds" if seed == "all" else f"world {seed}"
+
+
+def _scalar_keys(worlds: list[dict]) -> list[str]:
+    keys: list[str] = []
+    for w in worlds:
+        for k, v in w.items():
+            if k != "seed" and k not in keys and not isinstance(v, (list, dict)):
+                keys.append(k)
+    return keys
+
+
+def _cell(value) -> str:
+    if value is None:
+        return "-"
+    if isinstance(value, float):
+        return f"{value:.3f}"
+    return str(value)
 
 
 def target_met(key: str, value) -> bool | None:

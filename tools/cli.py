@@ -725,11 +725,17 @@ def bench_command(
     frames: Annotated[
         int | None, typer.Option("--frames", help="Frames per benchmark world.")
     ] = None,
+    quick: Annotated[
+        bool, typer.Option("--quick", help="The first world of the suite only.")
+    ] = False,
 ) -> None:
-    """Run the benchmark suite and print what each stage costs and achieves."""
+    """Run the benchmark suite and print what each stage costs and achieves; results.json
+    and RESULTS.md (tables by stage) are written."""
     from tools.bench import TARGETS, run_bench
 
     config = with_overrides(_config(), "bench", out=str(out) if out else None, frames=frames)
+    if quick:
+        config = with_overrides(config, "bench", seeds=config.bench.seeds[:1])
     results = run_bench(config, progress=lambda msg: errors.print(f"[dim]{msg}[/]"))
     from tools.bench import target_met
 
@@ -742,7 +748,7 @@ def bench_command(
         met = [target_met(key, v) for v in values]
         shown = "" if rule is None else ("yes" if all(met) else "[red]NO[/]")
         table.add_row(key, *map(_figure, values), f"{rule[0]} {rule[1]}" if rule else "", shown)
-    console.print(f"results: {config.bench.out}")
+    console.print(f"results: {config.bench.out} and RESULTS.md beside it")
     missed = [k for k in TARGETS if not results["summary"][k]["met"]]
     if missed:
         console.print(f"[red]targets missed:[/] {escape(str(missed))}")

@@ -230,3 +230,28 @@ def test_an_image_message_shorter_than_its_size_is_a_clear_error(tmp_path):
                           data=np.zeros(3 * W * H - 5, np.uint8))  # fmt: skip
     with pytest.raises(InputError, match="holds 2299 bytes"):
         _colour(msg, tmp_path / "x.bag")
+
+
+def test_tf_links_are_interpolated_between_their_stamps():
+    from mapping.rosbag import TransformTree
+
+    def T_odom_base(t: float) -> np.ndarray:  # noqa: N802
+        # constant speed along x and constant yaw rate: exact under linear + spherical
+        return make_T(Rotation.from_euler("z", 20.0 * t, degrees=True).as_matrix(),
+                      [0.5 * t, 0.0, 0.0])  # fmt: skip
+
+    tree = TransformTree()
+    tree.add("/base_link", "camera_optical", 0.0, T_BASE_CAM, static=True)
+    stamps = [0.0, 0.1, 0.2, 0.3, 2.0, 2.1]  # a 1.7 s gap after 0.3 s
+    for t in stamps[::-1]:  # out of order, as merged topics may be
+        tree.add("odom", "base_link", t, T_odom_base(t))
+    query = np.array([0.05, 0.27, 1.0, 2.15, 2.5, -0.05])
+    got = tree.poses("camera_optical", query)
+    for t, T in zip(query[:2], got[:2]):
+        np.testing.assert_allclose(T, T_odom_base(t) @ T_BASE_CAM, atol=1e-9)
+    assert got[2] is None  # inside the gap: no pose invented
+    np.testing.assert_allclose(got[3], T_odom_base(2.1) @ T_BASE_CAM)  # just after the last
+    assert got[4] is None  # too far after it
+    np.testing.assert_allclose(got[5], T_odom_base(0.0) @ T_BASE_CAM)  # just before the first
+    assert tree.root("camera_optical") == "odom"
+    assert tree.poses("nowhere", query) == [None] * len(query)
