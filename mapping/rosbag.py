@@ -16,6 +16,7 @@ Topics are found by type (colour and depth told apart by the image encoding) unl
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from collections.abc import Iterator
 from dataclasses import dataclass, field
@@ -210,9 +211,10 @@ def _write_tum(reader, bag: Path, folder: Path, topics: BagTopics) -> tuple[int,
         )
         imageio.atomic_write_text(folder / f"{kind}.txt", text)
     imageio.atomic_write_text(folder / "intrinsics.yaml", _intrinsics_yaml(info, size["rgb"], bag))
-    posed = _write_poses(folder, tree, camera_frame, [t for t, _ in sorted(lists["rgb"])])
-    source = {"bag": str(bag.resolve()), "topics": topics.__dict__ | {"poses": list(topics.poses)},
-              "poses_from": "the log's tf/odometry" if posed else None}  # fmt: skip
+    posed, root = _written_poses(folder, tree, camera_frame, [t for t, _ in sorted(lists["rgb"])])
+    poses_from = f"{camera_frame} in {root}, the log's tf/odometry (not ground truth)"
+    source = {"bag": str(bag.resolve()), "topics": dataclasses.asdict(topics),
+              "poses_from": poses_from if posed else None}  # fmt: skip
     imageio.atomic_write_text(folder / "source.json", json.dumps(source, indent=2))
     return len(lists["rgb"]), len(lists["depth"]), posed
 
@@ -324,19 +326,18 @@ def _field(msg, name: str):
     return getattr(msg, name) if hasattr(msg, name) else getattr(msg, name.upper())
 
 
-def _write_poses(folder: Path, tree: TransformTree, frame: str | None, times: list[float]) -> int:
-    from scipy.spatial.transform import Rotation
+def _written_poses(folder: Path, tree: TransformTree, frame: str | None, times: list[float]):
+    """``groundtruth.txt`` of the camera frame's poses in the tree's root at the colour stamps;
+    (poses written, the root frame)."""
+    from mapping.trajectory import write_tum  # evo and matplotlib: not on every detect_format
 
-    rows = []
-    for t, T in zip(times, tree.poses(frame, np.asarray(times)) if frame else []):
-        if T is not None:
-            q = Rotation.from_matrix(T[:3, :3]).as_quat()
-            rows.append(f"{t:.6f} " + " ".join(f"{v:.9f}" for v in (*T[:3, 3], *q)) + "\n")
-    if rows:
-        root = tree.root(frame)
-        header = f"# poses of {frame} in {root} from the log's tf/odometry (not ground truth)\n"
-        imageio.atomic_write_text(folder / "groundtruth.txt", header + "".join(rows))
-    return len(rows)
+    if frame is None:
+        return 0, None
+    poses = tree.poses(frame, np.asarray(times))
+    posed = sum(T is not None for T in poses)
+    if posed:
+        write_tum(folder / "groundtruth.txt", times, poses)
+    return posed, tree.root(frame)
 
 
 @dataclass

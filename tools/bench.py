@@ -204,9 +204,9 @@ def results_markdown(results: dict) -> str:
         f"Machine: {results.get('machine', {})}",
     ]
     head = ["figure", *[_column(w["seed"]) for w in worlds], "target", "met"]
-    shown: set[str] = set()
+    scalar, shown = _scalar_keys(worlds), set()
     for title, prefixes in SECTIONS:
-        keys = [k for k in _scalar_keys(worlds) if k.startswith(prefixes) and k not in shown]
+        keys = [k for k in scalar if k.startswith(prefixes) and k not in shown]
         if not keys:
             continue
         shown.update(keys)
@@ -229,12 +229,11 @@ def _column(seed) -> str:
 
 
 def _scalar_keys(worlds: list[dict]) -> list[str]:
-    keys: list[str] = []
-    for w in worlds:
-        for k, v in w.items():
-            if k != "seed" and k not in keys and not isinstance(v, (list, dict)):
-                keys.append(k)
-    return keys
+    """Every world's figure names in first-seen order, the sweeps and curves left out."""
+    keys = dict.fromkeys(
+        k for w in worlds for k, v in w.items() if k != "seed" and not isinstance(v, (list, dict))
+    )
+    return list(keys)
 
 
 def _cell(value) -> str:

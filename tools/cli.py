@@ -737,17 +737,6 @@ def bench_command(
     if quick:
         config = with_overrides(config, "bench", seeds=config.bench.seeds[:1])
     results = run_bench(config, progress=lambda msg: errors.print(f"[dim]{msg}[/]"))
-    from tools.bench import target_met
-
-    table = Table("figure", *[f"world {w['seed']}" for w in results["worlds"]], "target", "met")
-    for key in results["worlds"][0]:
-        values = [w.get(key) for w in results["worlds"]]
-        if key == "seed" or any(isinstance(v, (list, dict)) for v in values):
-            continue  # the sweeps and curves stay in the results file
-        rule = TARGETS.get(key.split(".")[0])
-        met = [target_met(key, v) for v in values]
-        shown = "" if rule is None else ("yes" if all(met) else "[red]NO[/]")
-        table.add_row(key, *map(_figure, values), f"{rule[0]} {rule[1]}" if rule else "", shown)
     console.print(f"results: {config.bench.out} and RESULTS.md beside it")
     missed = [k for k in TARGETS if not results["summary"][k]["met"]]
     if missed:

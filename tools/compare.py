@@ -36,8 +36,7 @@ assert {key for _, key in COMPARE_ROWS} <= set(FIGURE_KEYS)
 
 def compare(seq_path: Path, out: Path, config: SsodConfig, progress=None) -> dict:
     """Both runs, ``OUT/compare.json`` and ``OUT/report.html``; returns compare.json's record:
-    ``{"sequence", "sources", "figures": {source: {name: value}}}`` with the runs' ``stages``
-    (name, status, seconds) added (not written: timings differ run to run)."""
+    ``{"sequence", "sources", "figures": {source: {name: value}}}``."""
     from tools.pipeline import run
     from tools.seqinfo import open_configured
 
@@ -45,14 +44,13 @@ def compare(seq_path: Path, out: Path, config: SsodConfig, progress=None) -> dic
     if not (seq.has_poses and seq.has_annotations):
         raise InputError(seq.path, "ssod compare needs ground-truth poses and annotations")
     out = Path(out)
-    figures, stages = {}, {}
+    figures = {}
     for source in SOURCES:
         result = run(seq.path, out / source, with_overrides(config, "mapping", poses=source),
                      progress=progress)  # fmt: skip
         metrics = result["metrics"]["train"]
         figures[source] = {name: lookup(metrics, key) for name, key in FIGURE_KEYS.items()}
-        stages[source] = result["stages"]
     record = {"sequence": str(seq.path.resolve()), "sources": list(SOURCES), "figures": figures}
     imageio.atomic_write_text(out / COMPARE, json.dumps(record, indent=2))
     write_compare_report(out)
-    return record | {"stages": stages}
+    return record

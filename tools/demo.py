@@ -21,7 +21,7 @@ RUN = "run"
 
 def demo(out: Path, config: SsodConfig, progress=None) -> dict:
     """The world (generated once) and every stage on it; returns ``ssod run``'s result with
-    ``world`` (its summary), ``generated`` (whether this call made it) and ``seconds``."""
+    ``world`` (its summary) and ``seconds``."""
     from tools import pipeline
     from tools.synth.world import generate_world, load_summary
 
@@ -29,12 +29,8 @@ def demo(out: Path, config: SsodConfig, progress=None) -> dict:
         raise InputError("config", "synth.scans: the demo needs two scans (a training and a test)")
     started = time.perf_counter()
     world = Path(out) / WORLD
-    summary = load_summary(world, config.synth)
-    generated = summary is None
-    if generated:
-        summary = generate_world(world, config.synth, progress)
+    summary = load_summary(world, config.synth) or generate_world(world, config.synth, progress)
     scans = [f"{config.synth.captures[0]}_{scan}" for scan in (1, 2)]
     result = pipeline.run(world / scans[0], Path(out) / RUN, config, test_seq=world / scans[1],
                           progress=progress)  # fmt: skip
-    return result | {"world": summary, "generated": generated,
-                     "seconds": time.perf_counter() - started}  # fmt: skip
+    return result | {"world": summary, "seconds": time.perf_counter() - started}

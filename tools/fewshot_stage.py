@@ -132,6 +132,7 @@ def fewshot(
     }
     objects = np.flatnonzero(kind > 0)
     largest = max(cfg.shots)
+    supervised_shots = set(cfg.supervised_shots or cfg.shots)
     for k in sorted(cfg.shots):
         step(f"{k}-shot")
         for d in range(cfg.draws):
@@ -150,14 +151,14 @@ def fewshot(
                 per_draw["untrained"].setdefault(k, []).append(
                     scored(f"untrained_k{k}_d{d}", plain.classify(test_u))
                 )
-            if cfg.supervised and k in (cfg.supervised_shots or cfg.shots):
+            if cfg.supervised and k in supervised_shots:
                 net, head = supervised_detector(labelled, ex, train_inputs, emb_cfg, cfg, k, d,
                                                 device)  # fmt: skip
                 test_s = embed_table(net, test_inputs, test_table, device)
                 per_draw["supervised"].setdefault(k, []).append(
                     scored(f"supervised_k{k}_d{d}", head.classify(test_s))
                 )
-            if cfg.supervised_frcnn and k in (cfg.supervised_shots or cfg.shots):
+            if cfg.supervised_frcnn and k in supervised_shots:
                 seed = cfg.seed * 1000 + k * 10 + d
                 tuned = trained_detector(
                     train_seq, labelled.frame[ex], labelled.boxes_xyxy_px[ex], kind[ex], cfg,

@@ -35,8 +35,8 @@ class Stage:
     """One step of the pipeline: ``sections`` are the dotted config sections its outputs
     depend on, ``after`` the stages whose outputs it reads, ``outputs`` its files (relative to
     ``RUN``) that must exist for it to count as done. ``run(out, sequences, config, resume,
-    progress)`` gets ``RUN``, the sequences by folder ("" and "test"), and whether an earlier
-    try with the same key was cut off."""
+    progress)`` gets ``RUN``, the opened sequences by folder ("" and "test"), and whether an
+    earlier try with the same key was cut off."""
 
     name: str
     sections: tuple[str, ...]
@@ -48,10 +48,8 @@ class Stage:
 def _map(folder: str):
     def run(out, sequences, config, resume, progress):
         from tools import mapping_stage
-        from tools.seqinfo import open_configured
 
-        seq = open_configured(sequences[folder], config.reader)
-        return mapping_stage.run(seq, out / folder, config, progress).metrics
+        return mapping_stage.run(sequences[folder], out / folder, config, progress).metrics
 
     return run
 
@@ -192,11 +190,11 @@ def run(
     from tools.seqinfo import open_configured
 
     out = Path(out)
-    sequences = {"": Path(train_seq)} | ({TEST: Path(test_seq)} if test_seq else {})
-    annotated = True
-    for folder, path in sequences.items():
-        seq = open_configured(path, config.reader)  # a bad sequence fails before any file
-        annotated &= seq.has_annotations
+    paths = {"": Path(train_seq)} | ({TEST: Path(test_seq)} if test_seq else {})
+    # Opened once, here: a bad sequence fails before any file is written.
+    sequences = {folder: open_configured(path, config.reader) for folder, path in paths.items()}
+    annotated = all(seq.has_annotations for seq in sequences.values())
+    for folder, path in paths.items():
         start_run(out / folder, path)
     stages = stages_for(test_seq is not None, annotated)
     names = [s.name for s in stages]
@@ -208,7 +206,7 @@ def run(
     dumped = config.model_dump(mode="json")
     done = []
     for stage in stages:
-        keys[stage.name] = stage_key(stage, dumped, sequences, keys)
+        keys[stage.name] = stage_key(stage, dumped, paths, keys)
         entry = record["stages"].get(stage.name, {})
         fresh = entry.get("key") == keys[stage.name] and all(
             (out / p).exists() for p in stage.outputs

@@ -22,11 +22,11 @@ from mapping import imageio
 from mapping.errors import InputError
 from tools.config import SsodConfig
 from tools.figures import png_bytes, pyplot
-from tools.runs import lookup, read_metrics
+from tools.pipeline import TEST
+from tools.runs import RUN_JSON, lookup, map_points, named_sequence, read_metrics
 
 REPORT = "report.html"
 FIGURES = "report"
-TEST = "test"
 PAIR_EXAMPLES = 4
 
 # (row name, scope, dotted metric): the headline, in the order a reader asks.
@@ -99,12 +99,14 @@ def write_compare_report(out: Path) -> Path:
 def write_report(run: Path, config: SsodConfig) -> Path:
     """``RUN/report.html`` and the figures it draws; returns the page's path."""
     run = Path(run)
-    if not (run / "run.json").is_file():
+    sequence = named_sequence(run / RUN_JSON)
+    if sequence is None:
         raise InputError(run, "not a run folder (no run.json): run `ssod run` first")
     scopes = report_metrics(run)
+    objects = run_objects(run)
     (run / FIGURES).mkdir(exist_ok=True)
     drawn = {
-        "map_top": _write_png(run, "map_top.png", map_top_view(run)),
+        "map_top": _write_png(run, "map_top.png", map_top_view(run, objects)),
         "pairs": _write_png(run, "pairs.png", pair_examples(run, config)),
     }
     sections = [
@@ -124,9 +126,9 @@ def write_report(run: Path, config: SsodConfig) -> Path:
             "Few-shot detection on the test scan",
             _fewshot_table(scopes["test"]) + _images(run, ["test/fewshot/fewshot_map.png"]),
         ),  # fmt: skip
-        _section("Objects", _object_table(run)),
+        _section("Objects", _object_table(run, objects)),
     ]
-    return _write_page(run, f"ssod run {run.name}", _sequence_of(run), "".join(sections))
+    return _write_page(run, f"ssod run {run.name}", sequence, "".join(sections))
 
 
 def _write_page(folder: Path, title: str, sequence: str, body: str) -> Path:
@@ -148,11 +150,11 @@ _STYLE = (
 )
 
 
-def _sequence_of(run: Path) -> str:
-    try:
-        return json.loads((run / "run.json").read_text())["sequence"]
-    except (OSError, json.JSONDecodeError, KeyError):
-        return "?"
+def run_objects(run: Path) -> list[dict]:
+    """The objects of the run's ``objects.json`` ([] before ``ssod export``)."""
+    from tools.objects_stage import OBJECTS, read_objects
+
+    return read_objects(run)["objects"] if (Path(run) / OBJECTS).is_file() else []
 
 
 def _write_png(run: Path, name: str, png: bytes | None) -> str | None:
@@ -232,11 +234,9 @@ def _images(run: Path, paths: list[str | None]) -> str:
     return "".join(f"<img src='{html.escape(p)}' alt='{html.escape(p)}'>" for p in present)
 
 
-def _object_table(run: Path) -> str:
-    path = run / "objects.json"
-    if not path.is_file():
+def _object_table(run: Path, objects: list[dict]) -> str:
+    if not objects:
         return ""
-    objects = json.loads(path.read_text())["objects"]
     head = ("", "id", "label", "centroid (m)", "size (m)", "views", "first seen", "last seen",
             "instance")  # fmt: skip
     rows = []
@@ -261,28 +261,22 @@ def _vec(v) -> str:
 # ---- figures the report draws ----
 
 
-def map_top_view(run: Path, max_points: int = 60_000) -> bytes | None:
-    """PNG bytes: the fused map's points seen from above (along the cameras' mean "down"), the
-    objects' footprints and ids over them; None without a map."""
-    import open3d as o3d
-
+def map_top_view(run: Path, objects: list[dict], max_points: int = 60_000) -> bytes | None:
+    """PNG bytes: the fused map's points seen from above (along the cameras' mean "down"),
+    ``objects``' footprints and ids over them; None without a map."""
     from mapping.trajectory import read_tum_trajectory
 
-    path, trajectory = run / "map.ply", run / "trajectory.tum"
-    if not path.is_file() or not trajectory.is_file():
+    trajectory = run / "trajectory.tum"
+    sample = map_points(run, max_points) if trajectory.is_file() else None
+    if sample is None:
         return None
-    cloud = o3d.io.read_point_cloud(str(path))
-    points, colours = np.asarray(cloud.points), np.asarray(cloud.colors)
-    if len(points) == 0:
-        return None
+    points, colours = sample
     _, poses = read_tum_trajectory(trajectory)
     basis = top_view_basis(np.asarray(poses))
-    pick = np.random.default_rng(0).permutation(len(points))[:max_points]
-    xy = points[pick] @ basis.T
+    xy = points @ basis.T
     fig, ax = pyplot().subplots(figsize=(7, 7), dpi=100)
-    ax.scatter(xy[:, 0], xy[:, 1], s=0.3, c=colours[pick] if len(colours) else "0.5")
-    objects = run / "objects.json"
-    for o in json.loads(objects.read_text())["objects"] if objects.is_file() else []:
+    ax.scatter(xy[:, 0], xy[:, 1], s=0.3, c=colours if len(colours) else "0.5")
+    for o in objects:
         corners = _box_corners(np.array(o["aabb_min_m"]), np.array(o["aabb_max_m"])) @ basis.T
         lo, hi = corners.min(axis=0), corners.max(axis=0)
         ax.add_patch(pyplot().Rectangle(lo, *(hi - lo), fill=False, color="red", lw=1))

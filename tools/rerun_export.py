@@ -11,13 +11,14 @@ without a pose are left out.
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import numpy as np
 
 from mapping.errors import InputError
 from tools.config import SsodConfig
+from tools.report import run_objects
+from tools.runs import map_points
 
 MAP_POINTS = 200_000
 
@@ -72,22 +73,18 @@ def _log_static(rec, rr, run: Path, poses) -> None:
     centres = np.array([p[:3, 3] for p in poses if p is not None])
     if len(centres) > 1:
         rec.log("world/trajectory", rr.LineStrips3D([centres]), static=True)
-    if (run / "map.ply").is_file():
-        import open3d as o3d
-
-        cloud = o3d.io.read_point_cloud(str(run / "map.ply"))
-        points, colours = np.asarray(cloud.points), np.asarray(cloud.colors)
-        pick = np.random.default_rng(0).permutation(len(points))[:MAP_POINTS]
-        rec.log("world/map", rr.Points3D(points[pick], colors=colours[pick] if len(colours)
-                                         else None, radii=0.005), static=True)  # fmt: skip
-    if (run / "objects.json").is_file():
-        objects = json.loads((run / "objects.json").read_text())["objects"]
-        if objects:
-            lo = np.array([o["aabb_min_m"] for o in objects])
-            hi = np.array([o["aabb_max_m"] for o in objects])
-            labels = [o["label"] or f"object {o['id']}" for o in objects]
-            rec.log("world/objects", rr.Boxes3D(mins=lo, sizes=hi - lo, labels=labels),
-                    static=True)  # fmt: skip
+    sample = map_points(run, MAP_POINTS)
+    if sample is not None:
+        points, colours = sample
+        rec.log("world/map", rr.Points3D(points, colors=colours if len(colours) else None,
+                                         radii=0.005), static=True)  # fmt: skip
+    objects = run_objects(run)
+    if objects:
+        lo = np.array([o["aabb_min_m"] for o in objects])
+        hi = np.array([o["aabb_max_m"] for o in objects])
+        labels = [o["label"] or f"object {o['id']}" for o in objects]
+        rec.log("world/objects", rr.Boxes3D(mins=lo, sizes=hi - lo, labels=labels),
+                static=True)  # fmt: skip
 
 
 def _log_frame(rec, rr, seq, i: int, T_world_cam, table, cluster) -> None:

@@ -23,7 +23,7 @@ def start_run(out: Path, sequence: Path) -> None:
     folder of another sequence is refused (its results would be mixed with the new ones)."""
     out = Path(out)
     resolved = str(Path(sequence).resolve())
-    existing = _named_sequence(out / RUN_JSON)
+    existing = named_sequence(out / RUN_JSON)
     if existing is not None and existing != resolved:
         raise InputError(out, f"already a run folder of {existing}: choose another folder")
     out.mkdir(parents=True, exist_ok=True)
@@ -31,7 +31,8 @@ def start_run(out: Path, sequence: Path) -> None:
     imageio.atomic_write_text(out / RUN_JSON, json.dumps(record, indent=2))
 
 
-def _named_sequence(path: Path) -> str | None:
+def named_sequence(path: Path) -> str | None:
+    """The sequence a ``run.json`` names (None where there is no such file)."""
     if not path.is_file():
         return None
     try:
@@ -47,7 +48,7 @@ def run_sequence(run: Path, config: SsodConfig) -> Sequence:
         raise InputError(
             run, "not a run folder (no run.json): run `ssod map` first or pass --sequence"
         )
-    return open_configured(Path(_named_sequence(path)), config.reader)
+    return open_configured(Path(named_sequence(path)), config.reader)
 
 
 def write_config(run: Path, config: SsodConfig) -> None:
@@ -68,6 +69,22 @@ def read_metrics(run: Path) -> dict:
     if not isinstance(metrics, dict):
         raise InputError(path, "not a JSON object")
     return metrics
+
+
+def map_points(run: Path, at_most: int) -> tuple[np.ndarray, np.ndarray] | None:
+    """(points (n,3) m, colours (n,3) or (0,3)) of the run's ``map.ply``, a seeded sample of
+    ``at_most`` of them; None without a map or with an empty one."""
+    import open3d as o3d
+
+    path = Path(run) / "map.ply"
+    if not path.is_file():
+        return None
+    cloud = o3d.io.read_point_cloud(str(path))
+    points, colours = np.asarray(cloud.points), np.asarray(cloud.colors)
+    if len(points) == 0:
+        return None
+    pick = np.random.default_rng(0).permutation(len(points))[:at_most]
+    return points[pick], colours[pick] if len(colours) else colours
 
 
 def lookup(metrics: dict, dotted: str):
