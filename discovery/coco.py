@@ -112,6 +112,9 @@ def ap50_per_category(
         evaluation.params.catIds = wanted
         evaluation.params.iouThrs = np.array([0.5])
         evaluation.params.maxDets = [100]
+        # Only the all-areas range is read below: the other three would cost 3x the matching.
+        evaluation.params.areaRng = evaluation.params.areaRng[:1]
+        evaluation.params.areaRngLbl = evaluation.params.areaRngLbl[:1]
         evaluation.evaluate()
         evaluation.accumulate()
     precision = evaluation.eval["precision"]  # (iou, recall, category, area, max dets)

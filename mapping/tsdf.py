@@ -155,14 +155,14 @@ class TsdfMap:
         """
         if self.active_blocks == 0:
             return o3d.geometry.PointCloud()
-        return self._grid.extract_point_cloud(weight_threshold).cpu().to_legacy()
+        return _sorted_cloud(self._grid.extract_point_cloud(weight_threshold).cpu().to_legacy())
 
     def mesh(self, weight_threshold: float = DEFAULT_WEIGHT_THRESHOLD) -> o3d.geometry.TriangleMesh:
         """The TSDF's zero level set by marching cubes, legacy, in world coordinates (m), with
         vertex colours (0..1) and unit vertex normals."""
         if self.active_blocks == 0:
             return o3d.geometry.TriangleMesh()
-        mesh = self._grid.extract_triangle_mesh(weight_threshold).cpu().to_legacy()
+        mesh = _sorted_mesh(self._grid.extract_triangle_mesh(weight_threshold).cpu().to_legacy())
         if not mesh.has_vertex_normals():
             mesh.compute_vertex_normals()
         return mesh
@@ -233,3 +233,33 @@ def _checked_frame(rgb, depth_m, K, T_world_cam):
     if not np.all(np.isfinite(depth_m)):
         depth_m = np.where(np.isfinite(depth_m), depth_m, np.float32(0.0))
     return np.ascontiguousarray(depth_m), K, np.asarray(T_world_cam, dtype=np.float64)
+
+
+# The voxel blocks come out in the order threads inserted them into Open3D's hash map: sorting
+# by position makes map.ply and mesh.ply the same bytes for the same poses.
+def _sorted_cloud(cloud: o3d.geometry.PointCloud) -> o3d.geometry.PointCloud:
+    points = np.asarray(cloud.points)
+    order = np.lexsort(points.T[::-1])
+    out = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points[order]))
+    if cloud.has_colors():
+        out.colors = o3d.utility.Vector3dVector(np.asarray(cloud.colors)[order])
+    if cloud.has_normals():
+        out.normals = o3d.utility.Vector3dVector(np.asarray(cloud.normals)[order])
+    return out
+
+
+def _sorted_mesh(mesh: o3d.geometry.TriangleMesh) -> o3d.geometry.TriangleMesh:
+    vertices = np.asarray(mesh.vertices)
+    order = np.lexsort(vertices.T[::-1])
+    rank = np.empty_like(order)
+    rank[order] = np.arange(len(order))
+    triangles = rank[np.asarray(mesh.triangles)]
+    triangles = triangles[np.lexsort(triangles.T[::-1])]
+    out = o3d.geometry.TriangleMesh(
+        o3d.utility.Vector3dVector(vertices[order]), o3d.utility.Vector3iVector(triangles)
+    )
+    if mesh.has_vertex_colors():
+        out.vertex_colors = o3d.utility.Vector3dVector(np.asarray(mesh.vertex_colors)[order])
+    if mesh.has_vertex_normals():
+        out.vertex_normals = o3d.utility.Vector3dVector(np.asarray(mesh.vertex_normals)[order])
+    return out

@@ -47,14 +47,14 @@ class CropBank:
             dx = dy = np.full(n, j)
         else:
             dx, dy = rng.integers(0, 2 * j + 1, n), rng.integers(0, 2 * j + 1, n)
-        rows = dy[:, None] + np.arange(s)[None, :]
-        cols = dx[:, None] + np.arange(s)[None, :]
-        pick = (np.asarray(ids)[:, None, None], rows[:, :, None], cols[:, None, :])
-        rgb = torch.from_numpy(self.rgb[pick]).permute(0, 3, 1, 2).float() / 255.0
+        # One slice per crop: a fancy-indexed gather of every pixel is ~10x slower.
+        windows = [(int(i), slice(y, y + s), slice(x, x + s)) for i, y, x in zip(ids, dy, dx)]
+        picked = np.stack([self.rgb[w] for w in windows]) if n else self.rgb[:0, :s, :s]
+        rgb = torch.from_numpy(picked).permute(0, 3, 1, 2).float() / 255.0
         parts = [rgb]
         if self.depth is not None:
-            depth = torch.from_numpy(self.depth[pick].astype(np.float32))[:, None]
-            parts.append(depth / DEPTH_RANGE_M)
+            depth = np.stack([self.depth[w] for w in windows]) if n else self.depth[:0, :s, :s]
+            parts.append(torch.from_numpy(depth.astype(np.float32))[:, None] / DEPTH_RANGE_M)
         if rng is not None:
             c = self.colour_jitter
             if c > 0:

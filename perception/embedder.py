@@ -81,9 +81,13 @@ class CnnEmbedder(Embedder):
             _block(4 * w, 4 * w, 2),  # 4x4
         )
         self.projection = nn.Linear(4 * w, dim)
+        # oneDNN's CPU convolutions run ~1.4x faster on channels-last tensors (measured at
+        # 64x64 crops, 2 cores); the weights keep that layout through .to() and checkpoints.
+        self.to(memory_format=torch.channels_last)
 
     def forward(self, batch: BoxBatch) -> torch.Tensor:
-        pooled = self.features(batch.crops).mean(dim=(2, 3))
+        crops = batch.crops.contiguous(memory_format=torch.channels_last)
+        pooled = self.features(crops).mean(dim=(2, 3))
         return functional.normalize(self.projection(pooled), dim=1)
 
     def config(self) -> dict:

@@ -15,6 +15,7 @@ import numpy as np
 from mapping.camera import downscaled_depth
 from mapping.frame import Frame
 from mapping.geometry import backproject
+from mapping.threads import open3d_threads
 from perception.proposals import Proposals, finished
 
 
@@ -105,9 +106,11 @@ class GeometricProposals:
             if len(remaining) < least:
                 break
             part = cloud.select_by_index(remaining)
-            _, inliers = part.segment_plane(
-                self.plane_distance_m, 3, self.ransac_iterations, probability=0.9999
-            )
+            # Threads would draw RANSAC's samples from the seeded generator in any order.
+            with open3d_threads(1):
+                _, inliers = part.segment_plane(
+                    self.plane_distance_m, 3, self.ransac_iterations, probability=0.9999
+                )
             inliers = np.asarray(inliers, dtype=np.int64)
             if len(inliers) < least:
                 break

@@ -224,8 +224,8 @@ def _show_world(summary: WorldSummary) -> None:
 def demo_command(
     out: Annotated[Path, typer.Option("--out", "-o", help="Where the demo goes.")] = DEMO_OUT,
 ) -> None:
-    """The main job on the embedded default: generate the default house (two scans, kept for
-    later runs), run every stage on it, print the headline figures and the report's path."""
+    """The main job on the embedded default: generate the demo house (seed 23, two scans, kept
+    for later runs), run every stage on it, print the headline figures and the report's path."""
     from tools.demo import demo
 
     result = _run_stage(demo, out, load_config(State.config_path, DEMO_PRESET))
@@ -533,12 +533,12 @@ def moved_command(
 def align_command(
     run_a: Annotated[Path, typer.Argument(help="The reference run folder (scan A).")],
     run_b: Annotated[Path, typer.Argument(help="The run folder to bring into A's frame.")],
-    voxel: Annotated[float, typer.Option("--voxel", help="Registration voxel (m).")] = 0.05,
+    voxel: Annotated[float, typer.Option("--voxel", help="Registration voxel (m).")] = 0.08,
 ) -> None:
     """Register scan B's map to scan A's (global registration, then ICP); records T_A_B."""
     from tools.mapping_stage import align_runs
 
-    record = align_runs(run_a, run_b, voxel_m=voxel)
+    record = align_runs(run_a, run_b, voxel_m=voxel, threads=_config().mapping.pose_threads)
     table = Table("fitness", "inlier RMSE m", "accepted", "error deg", "error m")
     table.add_row(
         f"{record['fitness']:.3f}",

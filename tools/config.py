@@ -396,6 +396,13 @@ class MappingConfig(Section):
     poses: Literal["gt", "estimate", "refine"] = Field(
         "estimate", description="gt: the sequence's poses; estimate: from scratch; refine."
     )
+    pose_threads: int = Field(
+        1,
+        ge=0,
+        description="Open3D threads while poses are estimated and maps aligned: 1 makes them"
+        " bit-identical run to run (its parallel ICP and odometry sum in the order threads"
+        " finish); 0 = every core, faster, not reproducible.",
+    )
     odometry: OdometryConfig = Field(default_factory=OdometryConfig)
     graph: GraphConfig = Field(default_factory=GraphConfig)
     tsdf: TsdfConfig = Field(default_factory=TsdfConfig)
@@ -515,7 +522,12 @@ class ObjectMapConfig(Section):
         gt=0,
         description="A box's points are those within this depth behind its nearest tenth (m).",
     )
-    voxel_m: float = Field(0.005, gt=0, description="Voxel of the object clouds (m).")
+    voxel_m: float = Field(
+        0.01,
+        gt=0,
+        description="Voxel of the object clouds (m); the cleaning's cost grows as"
+        " its inverse cube.",
+    )
     outlier_neighbours: int = Field(20, ge=1, description="Statistical outlier filter: neighbours.")
     outlier_std_ratio: float = Field(
         2.0, gt=0, description="Statistical outlier filter: spread (standard deviations) kept."
@@ -596,13 +608,20 @@ def _merged(base: dict, over: dict) -> dict:
 
 
 # What ``ssod demo`` changes from the defaults so the whole pipeline fits in ten minutes on two
-# cores (the README's figure); a --config file goes over it. The house stays the default one.
+# cores (the README's figure); a --config file goes over it.
 DEMO_PRESET: dict = {
-    # Each scan's grid capture: the robot looks around at every place, so it sees every
-    # instance; the tour sees a few rooms only.
-    "synth": {"captures": ["grid"]},
-    "perception": {"embedding": {"steps": 600, "lr_decay_every": 300}},
-    "fewshot": {"draws": 2, "supervised_shots": [1, 5], "supervised_steps": 100},
+    # Each scan's grid capture: the robot looks around at every place; the tour sees a few
+    # rooms only. House 23 (two rooms, 32 instances) was picked among seeds 1-40 by how many
+    # object views over the paper's size filter its grid scans hold (a projection count, then
+    # the rendered annotations), with 300 frames in both scans, before any stage ran on it:
+    # seed 0's four rooms leave 22 such boxes in scan 1 (README, "The demo").
+    "synth": {"seed": 23, "captures": ["grid"]},
+    # The ground-truth-pose association beside the estimated one is `ssod compare`'s job.
+    "perception": {
+        "association": {"evaluate_gt_poses": False},
+        "embedding": {"steps": 400, "lr_decay_every": 200},
+    },
+    "fewshot": {"draws": 2, "supervised_shots": [1], "supervised_steps": 100},
 }
 
 

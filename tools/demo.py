@@ -1,7 +1,7 @@
-"""``ssod demo``: the main job on the embedded default house.
+"""``ssod demo``: the main job on the embedded default, the demo house.
 
-``demo(OUT, config)`` generates the default synthetic house into ``OUT/world/`` (two scans,
-each a grid scan of every place; kept and reused while the synth config is unchanged) and runs
+``demo(OUT, config)`` generates the demo house (``DEMO_PRESET``'s seed) into ``OUT/world/``
+(two scans, each a grid scan; kept and reused while the synth config is unchanged) and runs
 ``ssod run`` on it, scan 1 the training scan and scan 2 the test scan, poses estimated, into
 ``OUT/run/`` (report in ``OUT/run/report.html``). The config is ``DEMO_PRESET`` (fewer training
 steps) under the user's ``--config``.

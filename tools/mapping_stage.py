@@ -22,10 +22,11 @@ from mapping.errors import InputError
 from mapping.odometry import KissOdometry, OdometryPolicy, RgbdOdometry
 from mapping.sequence import Sequence
 from mapping.slam import GraphSettings, LoopSettings, PoseEstimate, estimate_poses
+from mapping.threads import open3d_threads
 from mapping.trajectory import evaluate, plot_trajectories, write_kitti, write_tum
 from mapping.tsdf import TsdfMap
 from tools.config import MappingConfig, SsodConfig
-from tools.runs import finite, start_run, write_config
+from tools.runs import finite, start_run, write_config, write_metrics
 
 Progress = Callable[[str, int, int], None]
 
@@ -98,14 +99,15 @@ def run(seq: Sequence, out: Path, config: SsodConfig, progress: Progress | None 
     seconds = {}
     started = time.perf_counter()
     graph, loops = graph_settings(cfg)
-    estimate = estimate_poses(
-        seq,
-        cfg.poses,
-        None if cfg.poses == "gt" else odometry_policy(cfg),
-        graph,
-        loops,
-        progress=(lambda i, n: progress("poses", i, n)) if progress else None,
-    )
+    with open3d_threads(cfg.pose_threads):
+        estimate = estimate_poses(
+            seq,
+            cfg.poses,
+            None if cfg.poses == "gt" else odometry_policy(cfg),
+            graph,
+            loops,
+            progress=(lambda i, n: progress("poses", i, n)) if progress else None,
+        )
     seconds["poses"] = time.perf_counter() - started
     posed = [p for p in estimate.poses if p is not None]
     if not posed:
@@ -125,7 +127,7 @@ def run(seq: Sequence, out: Path, config: SsodConfig, progress: Progress | None 
     plot_trajectories(
         out / "trajectory.png", estimate.poses, gt, title=f"{seq.path.name}: {cfg.poses}"
     )
-    imageio.atomic_write_text(out / "metrics.json", json.dumps(metrics, indent=2))
+    write_metrics(out, metrics)
     return MappingOutcome(estimate, metrics, seconds)
 
 
@@ -198,9 +200,16 @@ def _rate(count: int, seconds: float | None) -> float | None:
     return count / seconds if seconds else None
 
 
-def align_runs(run_a: Path, run_b: Path, voxel_m: float = 0.05, min_fitness: float = 0.3) -> dict:
+# The features' voxel of map alignment: on the demo house's two 300-frame grid maps 8 cm gave
+# the same transform as 5 cm (0.28 deg, 5 mm from the truth) in 12 s instead of 31 s.
+ALIGN_VOXEL_M = 0.08
+
+
+def align_runs(run_a: Path, run_b: Path, voxel_m: float = ALIGN_VOXEL_M, min_fitness: float = 0.3,
+               threads: int = 1) -> dict:  # fmt: skip
     """Register run B's map to run A's: ``T_A_B`` (B's map frame in A's), written to both runs
-    as ``alignment.json``; with ground truth in both, the alignment's error too."""
+    as ``alignment.json``; with ground truth in both, the alignment's error too. ``threads``
+    as ``mapping.pose_threads`` (1: the same transform every run)."""
     import open3d as o3d
 
     from mapping.align import align_maps, alignment_error
@@ -213,7 +222,8 @@ def align_runs(run_a: Path, run_b: Path, voxel_m: float = 0.05, min_fitness: flo
         if not path.is_file():
             raise InputError(path, "no map here: run `ssod map` on this run folder first")
         clouds.append(o3d.io.read_point_cloud(str(path)))
-    result = align_maps(clouds[1], clouds[0], voxel_m=voxel_m, min_fitness=min_fitness)
+    with open3d_threads(threads):
+        result = align_maps(clouds[1], clouds[0], voxel_m=voxel_m, min_fitness=min_fitness)
     record = {
         "run_a": str(run_a),
         "run_b": str(run_b),

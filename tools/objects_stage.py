@@ -1,7 +1,8 @@
 """The object map of a run folder (``ssod export``) and what moved between two (``ssod moved``).
 
 ``object_map`` turns each cluster of ``clusters.json`` into a 3D object: its members'
-foreground depth points moved to the map frame by the run's poses, cleaned, merged with the
+foreground depth points moved to the map frame by the run's poses, cleaned, dropped unless
+object-sized (``objects.max_extent_m``: furniture and walls cluster too), merged with the
 objects of other clusters that occupy the same place. It writes ``objects.json`` (schema in
 ``OBJECTS_SCHEMA`` and the README), ``objects/object_NNNN.ply`` and ``.png`` (the points and a
 representative crop of each object) and ``object_map.ply`` (the fused map, objects coloured).
@@ -116,23 +117,10 @@ def object_map(run: Path, config: SsodConfig, progress: Progress | None = None) 
     raw, crops = cluster_points(seq, table, cluster, vectors, poses, cfg, progress)
     shapes = {c: geometry_of(cleaned(np.concatenate(p), **_cleaning(cfg)))
               for c, p in raw.items() if p}  # fmt: skip
-    shapes = {
-        c: g for c, g in shapes.items() if g is not None and len(g.points_m) >= cfg.min_points
-    }
-    kept = sorted(shapes)
-    groups = [[kept[i] for i in g] for g in merged_groups([shapes[c] for c in kept],
-                                                          cfg.merge_overlap)]  # fmt: skip
-    objects, merged_label = [], cluster.copy()
-    for group in groups:
-        shape = (
-            shapes[group[0]]
-            if len(group) == 1
-            else geometry_of(
-                cleaned(np.concatenate([q for c in group for q in raw[c]]), **_cleaning(cfg))
-            )
-        )
-        if shape is None:
-            continue
+    groups, oversized = object_groups(shapes, raw, cfg)
+    kept = sorted(c for group, _ in groups for c in group)
+    objects, merged_label = [], np.where(np.isin(cluster, kept), cluster, -1)
+    for group, shape in groups:
         members = np.flatnonzero(np.isin(cluster, group))
         merged_label[members] = group[0]
         objects.append((group, shape, members))
@@ -146,7 +134,7 @@ def object_map(run: Path, config: SsodConfig, progress: Progress | None = None) 
     document = {"frame": "map", "poses": source, "sequence": str(seq.path), "objects": records}
     imageio.atomic_write_text(run / OBJECTS, json.dumps(document, indent=1))
     write_object_map(run / "map.ply", run / "object_map.ply", [o[1] for o in objects])
-    metrics = {"count": len(records), "clusters": len(kept),
+    metrics = {"count": len(records), "clusters": len(kept), "oversized": len(oversized),
                "merged": sum(len(g) - 1 for g, _, _ in objects), "poses": source}  # fmt: skip
     metrics.update(
         scores(seq, table, cluster, merged_label, records, poses, source, config.discovery)
@@ -161,6 +149,31 @@ def _object_sized(shape: Geometry | None, cfg: ObjectMapConfig) -> bool:
     if shape is None or len(shape.points_m) < cfg.min_points:
         return False
     return float(np.max(shape.aabb_max_m - shape.aabb_min_m)) <= cfg.max_extent_m
+
+
+def object_groups(
+    shapes: dict[int, Geometry | None], raw: dict[int, list[np.ndarray]], cfg: ObjectMapConfig
+) -> tuple[list[tuple[list[int], Geometry]], list[int]]:
+    """The objects as (clusters, shape) from each cluster's cleaned ``shapes`` and ``raw``
+    points, and the clusters dropped as not object-sized.
+
+    Furniture and walls leave before the merge: an object on a shelf lies inside the shelf's
+    box and would merge into it. Clusters whose fused points are not object-sized stay the
+    objects they were."""
+    sized = {c: g for c, g in shapes.items() if _object_sized(g, cfg)}
+    enough = {c for c, g in shapes.items() if g is not None and len(g.points_m) >= cfg.min_points}
+    oversized = sorted(enough - set(sized))
+    kept = sorted(sized)
+    out = []
+    for group in merged_groups([sized[c] for c in kept], cfg.merge_overlap):
+        group = [kept[i] for i in group]
+        if len(group) == 1:
+            out.append((group, sized[group[0]]))
+            continue
+        fused = geometry_of(cleaned(np.concatenate([q for c in group for q in raw[c]]),
+                                    **_cleaning(cfg)))  # fmt: skip
+        out += [(group, fused)] if _object_sized(fused, cfg) else [([c], sized[c]) for c in group]
+    return out, oversized
 
 
 def _cleaning(cfg: ObjectMapConfig) -> dict:

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import os
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -117,7 +118,7 @@ def _moved(out, sequences, config, resume, progress):
     from tools.objects_stage import moved, read_objects
 
     if not all(read_objects(r)["poses"] == "gt" for r in (out, out / TEST)):
-        align_runs(out, out / TEST)  # the two maps into one frame first
+        align_runs(out, out / TEST, threads=config.mapping.pose_threads)  # into one frame
     return moved(out, out / TEST, config)
 
 
@@ -204,33 +205,133 @@ def run(
     record = _read_stages(out)
     keys: dict[str, str] = {}
     dumped = config.model_dump(mode="json")
-    done = []
     for stage in stages:
         keys[stage.name] = stage_key(stage, dumped, paths, keys)
-        entry = record["stages"].get(stage.name, {})
-        fresh = entry.get("key") == keys[stage.name] and all(
-            (out / p).exists() for p in stage.outputs
-        )
-        if fresh and stage.name not in redo:
-            done.append((stage.name, "up to date", entry.get("seconds", 0.0)))
-            continue
-        resume = record["started"].get(stage.name) == keys[stage.name]
-        record["started"][stage.name] = keys[stage.name]
-        record["stages"].pop(stage.name, None)
-        _write_stages(out, record)
-        if progress:
-            progress(stage.name, 0, 1)
-        started = time.perf_counter()
-        stage.run(out, sequences, config, resume, progress)
-        seconds = time.perf_counter() - started
-        record["stages"][stage.name] = {"key": keys[stage.name], "seconds": seconds}
-        record["started"].pop(stage.name, None)
-        _write_stages(out, record)
-        done.append((stage.name, "ran", seconds))
+    to_run = {s.name for s in stages if s.name in redo or not _fresh(s, out, record, keys)}
+    done, beside = [], {}
+    try:
+        for stage in stages:
+            if stage.name not in to_run:
+                entry = record["stages"].get(stage.name, {})
+                done.append((stage.name, "up to date", entry.get("seconds", 0.0)))
+                continue
+            started = time.perf_counter()
+            if stage.name in beside:
+                started -= beside.pop(stage.name).wait(stage.name)  # its own time, not the wait
+            else:
+                resume = _mark_started(stage, out, record, keys)
+                chain = [
+                    s for s in stages if s.name in BESIDE.get(stage.name, ()) and s.name in to_run
+                ]
+                if chain and (os.cpu_count() or 1) > 1:
+                    resumes = [_mark_started(s, out, record, keys) for s in chain]
+                    process = Beside(chain, out, sequences, config, resumes)
+                    beside.update({s.name: process for s in chain})
+                if progress:
+                    progress(stage.name, 0, 1)
+                stage.run(out, sequences, config, resume, progress)
+            seconds = time.perf_counter() - started
+            record["stages"][stage.name] = {"key": keys[stage.name], "seconds": seconds}
+            record["started"].pop(stage.name, None)
+            _write_stages(out, record)
+            done.append((stage.name, "ran", seconds))
+    finally:
+        for process in set(beside.values()):
+            process.stop()
     metrics = {"train": read_metrics(out)}
     if test_seq is not None:
         metrics["test"] = read_metrics(out / TEST)
     return {"stages": done, "metrics": metrics, "out": str(out)}
+
+
+def _fresh(stage: Stage, out: Path, record: dict, keys: dict[str, str]) -> bool:
+    """Whether the stage last finished with its present key and its outputs still exist."""
+    entry = record["stages"].get(stage.name, {})
+    return entry.get("key") == keys[stage.name] and all((out / p).exists() for p in stage.outputs)
+
+
+def _mark_started(stage: Stage, out: Path, record: dict, keys: dict[str, str]) -> bool:
+    """Records the stage as started; returns whether a try with the same key was cut off."""
+    resume = record["started"].get(stage.name) == keys[stage.name]
+    record["started"][stage.name] = keys[stage.name]
+    record["stages"].pop(stage.name, None)
+    _write_stages(out, record)
+    return resume
+
+
+# Stages of the test scan that run, in order, in a second process beside a training-scan
+# stage when they must run too (stage: the chain beside it). Pose estimation holds Open3D to
+# one thread (mapping.pose_threads) and proposals and the object map are mostly one thread of
+# Python: two such chains share the two cores.
+BESIDE = {"map": ("map_test", "propose_test"), "export": ("export_test",)}
+
+
+class Beside:
+    """Stages run one after another in a forked process (no progress bars) that dies with its
+    parent; ``wait(name)`` returns once that stage is done, with how long it ran before the
+    call, or raises what it raised."""
+
+    def __init__(self, stages: list[Stage], out: Path, sequences, config: SsodConfig,
+                 resumes: list[bool]):  # fmt: skip
+        import multiprocessing
+
+        context = multiprocessing.get_context("fork")
+        self._receive, send = context.Pipe(duplex=False)
+        self._left = [s.name for s in stages]
+        args = (send, stages, out, sequences, config, resumes, os.getpid())
+        self._process = context.Process(target=_run_beside, args=args, daemon=True)
+        self._process.start()
+        send.close()
+
+    def wait(self, name: str) -> float:
+        called = time.perf_counter()
+        try:
+            got, ok, outcome = self._receive.recv()
+        except EOFError:  # it died without a word: killed, or out of memory
+            got, ok, outcome = name, False, RuntimeError(f"stage {name} ended without finishing")
+        if got != name:
+            raise RuntimeError(f"stage {got} finished where {name} was awaited")
+        self._left.remove(name)
+        if not ok or not self._left:
+            self._process.join()
+        if not ok:
+            raise outcome
+        return max(0.0, outcome - (time.perf_counter() - called))
+
+    def stop(self) -> None:
+        if self._process.is_alive():
+            self._process.kill()
+        self._process.join()
+
+
+def _run_beside(send, stages, out, sequences, config, resumes, parent: int) -> None:
+    _die_with_parent(parent)
+    for stage, resume in zip(stages, resumes):
+        started = time.perf_counter()
+        try:
+            stage.run(out, sequences, config, resume, None)
+            message = (stage.name, True, time.perf_counter() - started)
+        except BaseException as error:  # handed to the parent, which raises it
+            message = (stage.name, False, error)
+        try:
+            send.send(message)
+        except Exception:  # an exception that does not pickle
+            send.send((stage.name, False, RuntimeError(f"stage {stage.name}: {message[2]!r}")))
+        if not message[1]:
+            return
+
+
+def _die_with_parent(parent: int) -> None:
+    """Linux: SIGKILL this process when its parent dies (a killed run leaves no writer)."""
+    import ctypes
+    import signal
+
+    try:
+        ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
+    except (OSError, AttributeError):
+        return
+    if os.getppid() != parent:  # the parent died before the call
+        os._exit(1)
 
 
 def stage_key(stage: Stage, dumped: dict, sequences: dict, keys: dict[str, str]) -> str:

@@ -16,6 +16,8 @@ from tools.seqinfo import open_configured
 
 RUN_JSON = "run.json"
 METRICS = "metrics.json"
+TIMINGS = "timings.json"  # speeds and durations, apart from the results
+TIMING_SUFFIXES = ("fps", "_per_s", "seconds")
 
 
 def start_run(out: Path, sequence: Path) -> None:
@@ -98,11 +100,57 @@ def lookup(metrics: dict, dotted: str):
 
 
 def merge_metrics(run: Path, **sections: dict) -> dict:
-    """``metrics.json`` with ``sections`` replaced, written back atomically."""
+    """``metrics.json`` with ``sections`` replaced (their timings merged into
+    ``timings.json``), written back atomically."""
+    results, timings = split_timings(finite(sections))
     metrics = read_metrics(run)
-    metrics.update(finite(sections))
+    metrics.update(results)
     imageio.atomic_write_text(Path(run) / METRICS, json.dumps(metrics, indent=2))
+    _merge_timings(run, timings)
     return metrics
+
+
+def write_metrics(run: Path, metrics: dict) -> None:
+    """``metrics.json`` and ``timings.json`` replaced by ``metrics``, split as ``split_timings``
+    splits it."""
+    results, timings = split_timings(finite(metrics))
+    imageio.atomic_write_text(Path(run) / METRICS, json.dumps(results, indent=2))
+    imageio.atomic_write_text(Path(run) / TIMINGS, json.dumps(timings, indent=2))
+
+
+def split_timings(metrics: dict) -> tuple[dict, dict]:
+    """(results, timings) of nested ``metrics``: the figures named as rates or durations
+    (``*fps``, ``*_per_s``, ``*seconds``) go to the timings, so the results of the same inputs
+    are the same bytes however fast the machine ran."""
+    results, timings = {}, {}
+    for key, value in metrics.items():
+        if key.endswith(TIMING_SUFFIXES):
+            timings[key] = value
+        elif isinstance(value, dict):
+            results[key], inner = split_timings(value)
+            if inner:
+                timings[key] = inner
+        else:
+            results[key] = value
+    return results, timings
+
+
+def read_timings(run: Path) -> dict:
+    """The run's ``timings.json`` ({} where there is none yet)."""
+    path = Path(run) / TIMINGS
+    try:
+        timings = json.loads(path.read_text()) if path.is_file() else {}
+    except json.JSONDecodeError:
+        raise InputError(path, "not valid JSON") from None
+    return timings if isinstance(timings, dict) else {}
+
+
+def _merge_timings(run: Path, timings: dict) -> None:
+    merged = read_timings(run)
+    for section, values in timings.items():
+        old = merged.get(section)
+        merged[section] = {**old, **values} if isinstance(old, dict) else values
+    imageio.atomic_write_text(Path(run) / TIMINGS, json.dumps(merged, indent=2))
 
 
 def finite(value):

@@ -10,6 +10,7 @@ from scipy.spatial.transform import Rotation
 from mapping.align import Alignment, align_maps, alignment_error
 from mapping.geometry import inverse, make_T, transform_points
 from mapping.readers import open_sequence
+from mapping.threads import open3d_threads
 from mapping.tsdf import TsdfMap
 
 
@@ -74,10 +75,11 @@ def test_a_random_cloud_is_not_accepted(scan_maps):
 def test_the_same_seed_gives_the_same_alignment(scan_maps):
     scan_a, scan_b = scan_maps
     moved_b = copy.deepcopy(scan_b).transform(inverse(known_motion()))
-    first = align_maps(moved_b, scan_a, voxel_m=0.1, seed=7)
-    second = align_maps(moved_b, scan_a, voxel_m=0.1, seed=7)
-    # ICP's parallel sums may differ in the last bits; RANSAC's draws do not.
-    np.testing.assert_allclose(first.T_target_source, second.T_target_source, atol=1e-9)
+    # On several threads RANSAC's draws and ICP's sums come in any order (mapping.threads).
+    with open3d_threads(1):
+        first = align_maps(moved_b, scan_a, voxel_m=0.1, seed=7)
+        second = align_maps(moved_b, scan_a, voxel_m=0.1, seed=7)
+    np.testing.assert_array_equal(first.T_target_source, second.T_target_source)
 
 
 def test_clouds_too_small_to_match_are_not_accepted():

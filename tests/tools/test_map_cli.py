@@ -17,8 +17,11 @@ def test_map_estimates_poses_and_writes_the_run_folder(ssod, exact_world, tmp_pa
                  "trajectory.png", "metrics.json"):  # fmt: skip
         assert (out / name).is_file() and (out / name).stat().st_size > 0, name
     m = json.loads((out / "metrics.json").read_text())["mapping"]
-    for key in ("ate_rmse_m", "ate_pct_path", "path_length_m", "loops_accepted", "fps"):
+    for key in ("ate_rmse_m", "ate_pct_path", "path_length_m", "loops_accepted"):
         assert key in m
+    # Speeds and durations stand apart, so the results of the same inputs are the same bytes.
+    timings = json.loads((out / "timings.json").read_text())["mapping"]
+    assert {"fps", "odometry_fps", "seconds"} <= set(timings) and "fps" not in m
     assert m["ate_rmse_m"] < 0.03
     lines = (out / "trajectory.tum").read_text().splitlines()
     assert m["frames"] == len([line for line in lines if not line.startswith("#")])
@@ -110,3 +113,25 @@ def test_map_on_two_frames_writes_valid_metrics_without_an_error_figure(
 def test_align_refuses_a_voxel_of_zero(ssod, tmp_path):
     code, _, err = ssod("align", tmp_path, tmp_path, "--voxel", "0")
     assert code == 2 and "voxel" in err
+
+
+def test_estimated_poses_and_maps_are_bit_identical_run_to_run(ssod, tiny_world, tmp_path):
+    # Open3D's parallel ICP and odometry differ in the last bits from run to run unless it
+    # runs on one thread (mapping.pose_threads = 1, the default).
+    for scan in ("trajectory_1", "grid_1"):
+        runs = [tmp_path / f"{scan}_{n}" for n in (1, 2)]
+        for out in runs:
+            assert ssod("map", tiny_world / scan, "--out", out)[0] == 0
+        for name in ("trajectory.tum", "map.ply", "mesh.ply"):
+            assert (runs[0] / name).read_bytes() == (runs[1] / name).read_bytes(), (scan, name)
+
+
+def test_threads_are_restored_after_a_pinned_block():
+    import open3d as o3d
+
+    from mapping.threads import open3d_threads
+
+    before = o3d.utility.get_max_threads()
+    with open3d_threads(1):
+        assert o3d.utility.get_max_threads() == 1
+    assert o3d.utility.get_max_threads() == before

@@ -4,13 +4,19 @@ from __future__ import annotations
 
 import json
 import re
+import shutil
+import signal
+import subprocess
+import sys
+import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from tools.pipeline import STAGES_JSON, stage_names
 from tools.report import report_metrics
-from tools.runs import lookup
+from tools.runs import TIMINGS, lookup
 
 QUICK = (
     "perception:\n"
@@ -36,6 +42,7 @@ def first_run(perception_world, tmp_path_factory):
     with pytest.raises(SystemExit) as exited:
         cli.main([str(a) for a in args])
     assert exited.value.code == 0
+    shutil.copytree(run, root / "reference")  # as it first came out: later tests rerun parts
     return root, cfg, run, args
 
 
@@ -139,3 +146,115 @@ def test_compare_sets_ground_truth_and_estimated_poses_side_by_side(first_run, s
     assert "poses compared" in stdout
     for source in record["sources"]:
         assert (out / source / "report.html").is_file()
+
+
+def _writes(out, sequences, config, resume, progress):
+    (out / "beside.txt").write_text(f"resume={resume} progress={progress}")
+    return {}
+
+
+def _fails(out, sequences, config, resume, progress):
+    from mapping.errors import InputError
+
+    raise InputError(out / "seq", "no frames here")
+
+
+def test_a_stage_beside_another_runs_in_its_own_process_and_hands_back_errors(tmp_path):
+    import os
+
+    from mapping.errors import InputError
+    from tools.config import SsodConfig
+    from tools.pipeline import Beside, Stage
+
+    both = [Stage("a", (), (), (), _writes), Stage("b", (), (), (), _fails)]
+    chain = Beside(both, tmp_path, {}, SsodConfig(), [True, False])
+    assert chain._process.pid != os.getpid()
+    assert chain.wait("a") >= 0.0
+    assert (tmp_path / "beside.txt").read_text() == "resume=True progress=None"
+    with pytest.raises(InputError, match="no frames here"):
+        chain.wait("b")
+    chain.stop()
+
+
+# ---- determinism and crash safety: runs in other processes against the first run ----
+
+BOOKKEEPING = {STAGES_JSON, TIMINGS}  # what a stage took, not what it found
+
+
+def _results(run: Path, written_in: Path) -> dict[str, bytes]:
+    """Every JSON and CSV file of the run folder by relative path, the path of the folder
+    they were written in replaced, bookkeeping left out."""
+    return {
+        str(p.relative_to(run)): p.read_bytes().replace(str(written_in).encode(), b"RUN")
+        for p in sorted(run.rglob("*"))
+        if p.suffix in (".json", ".csv") and p.name not in BOOKKEEPING and p.is_file()
+    }
+
+
+def _command(args: list, out: Path) -> list[str]:
+    """``args`` (the first run's) as a command of its own writing to ``out``."""
+    at = args.index("--out")
+    args = [*args[: at + 1], out, *args[at + 2 :]]
+    return [str(Path(sys.executable).with_name("ssod")), *map(str, args)]
+
+
+def _stages(run: Path, part: str) -> set[str]:
+    try:
+        return set(json.loads((run / STAGES_JSON).read_text()).get(part, {}))
+    except FileNotFoundError:
+        return set()
+
+
+def _kill_inside(command: list[str], run: Path, stage: str, delay_s: float) -> bool:
+    """Start ``command``, SIGKILL it ``delay_s`` after ``stage`` starts; False if it ended
+    first."""
+    process = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        while process.poll() is None and stage not in _stages(run, "started"):
+            time.sleep(0.01)
+        time.sleep(delay_s)
+        if process.poll() is not None:
+            return False
+        process.send_signal(signal.SIGKILL)
+        process.wait()
+        return True
+    finally:
+        if process.poll() is None:
+            process.kill()
+            process.wait()
+
+
+def _differing(run: Path, root: Path) -> list[str]:
+    """The results of ``run`` that differ from the first run's (``root/reference``)."""
+    want, got = _results(root / "reference", root / "run"), _results(run, run)
+    assert len(want) >= 15 and sorted(got) == sorted(want)
+    return [name for name in want if got[name] != want[name]]
+
+
+def test_a_second_run_with_the_same_seed_gives_the_same_results(first_run):
+    root, _, _, args = first_run
+    again = root / "again"
+    subprocess.run(_command(args, again), check=True, capture_output=True)
+    assert _differing(again, root) == []
+
+
+def test_a_run_killed_inside_stages_and_rerun_ends_as_an_uninterrupted_one(first_run):
+    root, _, _, args = first_run
+    run = root / "killed"
+    command = _command(args, run)
+    rng = np.random.default_rng(7)
+    killed = []
+    # Every other stage keeps the suite short; both scans' branches and the stages run beside
+    # others (map with map_test in a child process, export with export_test) are among them.
+    targets = stage_names()[::2]
+    assert {"map", "export_test"} <= set(targets)
+    for stage in targets:
+        if stage in _stages(run, "stages"):
+            continue  # the kill meant for an earlier stage came after this one had finished
+        if _kill_inside(command, run, stage, float(rng.uniform(0.0, 0.3))):
+            killed.append(stage)
+            for path in run.rglob("*.json"):
+                json.loads(path.read_text())  # written whole or not at all, never truncated
+    subprocess.run(command, check=True, capture_output=True)
+    assert len(killed) >= len(targets) // 2, killed
+    assert _differing(run, root) == []

@@ -1,0 +1,42 @@
+"""The object map's choice of objects: furniture dropped before the merge, unions kept sized."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from discovery.objectmap import geometry_of
+from tools.config import ObjectMapConfig
+from tools.objects_stage import object_groups
+
+
+def _box(rng, centre, sides, n=4000):
+    return rng.uniform(-np.asarray(sides) / 2, np.asarray(sides) / 2, (n, 3)) + centre
+
+
+def _shapes(raw):
+    return {c: geometry_of(np.concatenate(p)) for c, p in raw.items()}
+
+
+def test_a_shelf_is_dropped_before_it_can_swallow_the_object_on_it():
+    rng = np.random.default_rng(0)
+    raw = {
+        0: [_box(rng, [0, 0, 0.5], [1.2, 0.4, 1.0], 20000)],  # a shelf
+        1: [_box(rng, [0.1, 0, 0.6], [0.1, 0.1, 0.2])],  # a bottle on it
+        2: [_box(rng, [0.11, 0.01, 0.6], [0.1, 0.1, 0.2])],  # the bottle, another cluster
+    }
+    groups, oversized = object_groups(_shapes(raw), raw, ObjectMapConfig())
+    assert oversized == [0]
+    assert [g for g, _ in groups] == [[1, 2]]
+    assert np.max(groups[0][1].aabb_max_m - groups[0][1].aabb_min_m) < 0.3
+
+
+def test_clusters_whose_union_is_not_object_sized_stay_apart():
+    rng = np.random.default_rng(1)
+    raw = {
+        3: [_box(rng, [0, 0, 0], [0.5, 0.1, 0.1])],
+        4: [_box(rng, [0.3, 0, 0], [0.5, 0.1, 0.1])],  # overlaps 3 by 40%; together 0.8 m
+        5: [_box(rng, [2, 0, 0], [0.1, 0.1, 0.1], 20)],  # under min_points
+    }
+    cfg = ObjectMapConfig(merge_overlap=0.3)
+    groups, oversized = object_groups(_shapes(raw), raw, cfg)
+    assert [g for g, _ in groups] == [[3], [4]] and oversized == []
