@@ -208,7 +208,7 @@ def run(
     for stage in stages:
         keys[stage.name] = stage_key(stage, dumped, paths, keys)
     to_run = {s.name for s in stages if s.name in redo or not _fresh(s, out, record, keys)}
-    done, beside = [], {}
+    done, beside, processes = [], {}, []
     try:
         for stage in stages:
             if stage.name not in to_run:
@@ -225,8 +225,8 @@ def run(
                 ]
                 if chain and (os.cpu_count() or 1) > 1:
                     resumes = [_mark_started(s, out, record, keys) for s in chain]
-                    process = Beside(chain, out, sequences, config, resumes)
-                    beside.update({s.name: process for s in chain})
+                    processes.append(Beside(chain, out, sequences, config, resumes))
+                    beside.update({s.name: processes[-1] for s in chain})
                 if progress:
                     progress(stage.name, 0, 1)
                 stage.run(out, sequences, config, resume, progress)
@@ -236,7 +236,7 @@ def run(
             _write_stages(out, record)
             done.append((stage.name, "ran", seconds))
     finally:
-        for process in set(beside.values()):
+        for process in processes:
             process.stop()
     metrics = {"train": read_metrics(out)}
     if test_seq is not None:
@@ -305,13 +305,20 @@ class Beside:
 
 
 def _run_beside(send, stages, out, sequences, config, resumes, parent: int) -> None:
+    import sys
+    import traceback
+
     _die_with_parent(parent)
+    # The parent's progress display owns the redirected streams: write past it.
+    sys.stdout, sys.stderr = sys.__stdout__, sys.__stderr__
     for stage, resume in zip(stages, resumes):
         started = time.perf_counter()
         try:
             stage.run(out, sequences, config, resume, None)
             message = (stage.name, True, time.perf_counter() - started)
         except BaseException as error:  # handed to the parent, which raises it
+            if hasattr(error, "add_note"):  # Python 3.11+: the child's traceback travels too
+                error.add_note(f"in stage {stage.name}, beside:\n{traceback.format_exc()}")
             message = (stage.name, False, error)
         try:
             send.send(message)

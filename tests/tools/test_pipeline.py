@@ -207,7 +207,8 @@ def _stages(run: Path, part: str) -> set[str]:
 
 def _kill_inside(command: list[str], run: Path, stage: str, delay_s: float) -> bool:
     """Start ``command``, SIGKILL it ``delay_s`` after ``stage`` starts; False if it ended
-    first."""
+    first, or if the stage stood as started before (a stale entry: no telling when it began)."""
+    stale = stage in _stages(run, "started")
     process = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
         while process.poll() is None and stage not in _stages(run, "started"):
@@ -217,7 +218,7 @@ def _kill_inside(command: list[str], run: Path, stage: str, delay_s: float) -> b
             return False
         process.send_signal(signal.SIGKILL)
         process.wait()
-        return True
+        return not stale
     finally:
         if process.poll() is None:
             process.kill()
