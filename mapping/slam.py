@@ -11,6 +11,7 @@
 
 from __future__ import annotations
 
+import functools
 import time
 from collections import Counter
 from collections.abc import Callable
@@ -349,7 +350,9 @@ def estimate_grid_poses(
             progress(i + 1, len(seq))
     measured: dict[tuple[int, int], posegraph.PoseEdge] = {}
     sources: Counter = Counter()
-    clouds = _CloudCache()  # a frame takes part in several steps: its ICP cloud is made once
+    # A frame takes part in several steps: its ICP cloud is made once (PreparedFrame hashes by
+    # identity).
+    clouds = functools.cache(prepared_cloud)
     for a, links in seq.adjacency.items():
         for link in links:
             key = (min(a, link.index), max(a, link.index))
@@ -403,21 +406,8 @@ def _optimised(initial, edges, fixed: int | None, graph: GraphSettings, priors=N
     )
 
 
-class _CloudCache:
-    """``prepared_cloud`` of each prepared frame, made on first use (a grid scan's frames)."""
-
-    def __init__(self) -> None:
-        self.clouds: dict[tuple[int, float], object] = {}
-
-    def __call__(self, frame: PreparedFrame, voxel_m: float):
-        key = (id(frame), voxel_m)
-        if key not in self.clouds:
-            self.clouds[key] = prepared_cloud(frame, voxel_m)
-        return self.clouds[key]
-
-
 def _move_edge(policy: OdometryPolicy, prepared, a: int, b: int, nominal, graph: GraphSettings,
-               clouds: _CloudCache | None = None):  # fmt: skip
+               clouds: Callable | None = None):  # fmt: skip
     """The edge a -> b: registered from the nominal move, or the nominal move, loosely.
 
     A step's true length and direction are only roughly the nominal one (the nearest position

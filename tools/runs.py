@@ -61,16 +61,19 @@ def write_config(run: Path, config: SsodConfig) -> None:
 
 def read_metrics(run: Path) -> dict:
     """The run's ``metrics.json`` ({} where there is none yet)."""
-    path = Path(run) / METRICS
+    return _read_sections(Path(run) / METRICS)
+
+
+def _read_sections(path: Path) -> dict:
     if not path.is_file():
         return {}
     try:
-        metrics = json.loads(path.read_text())
+        sections = json.loads(path.read_text())
     except json.JSONDecodeError:
         raise InputError(path, "not valid JSON") from None
-    if not isinstance(metrics, dict):
+    if not isinstance(sections, dict):
         raise InputError(path, "not a JSON object")
-    return metrics
+    return sections
 
 
 def map_points(run: Path, at_most: int) -> tuple[np.ndarray, np.ndarray] | None:
@@ -137,12 +140,7 @@ def split_timings(metrics: dict) -> tuple[dict, dict]:
 
 def read_timings(run: Path) -> dict:
     """The run's ``timings.json`` ({} where there is none yet)."""
-    path = Path(run) / TIMINGS
-    try:
-        timings = json.loads(path.read_text()) if path.is_file() else {}
-    except json.JSONDecodeError:
-        raise InputError(path, "not valid JSON") from None
-    return timings if isinstance(timings, dict) else {}
+    return _read_sections(Path(run) / TIMINGS)
 
 
 def _merge_timings(run: Path, timings: dict) -> None:
