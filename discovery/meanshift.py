@@ -104,10 +104,17 @@ class MeanShift:
         flat = means.cpu().numpy()
         index = NearestNeighbors(radius=self.bandwidth).fit(flat)
         keep = np.ones(len(flat), dtype=bool)
-        for i in range(len(flat)):
-            if keep[i]:
-                keep[index.radius_neighbors(flat[i : i + 1], return_distance=False)[0]] = False
-                keep[i] = True
+        # Radius queries batched by block (one query each was minutes on 10,000 distinct means),
+        # a block at a time so the neighbour lists stay small where every mean is near.
+        for first in range(0, len(flat), self.chunk):
+            block = first + np.flatnonzero(keep[first : first + self.chunk])
+            if not len(block):
+                continue
+            near = index.radius_neighbors(flat[block], return_distance=False)
+            for i, neighbours in zip(block, near):
+                if keep[i]:
+                    keep[neighbours] = False
+                    keep[i] = True
         chosen = torch.as_tensor(np.flatnonzero(keep), device=means.device)
         return means[chosen], counts[chosen]
 

@@ -1,31 +1,38 @@
-"""``ssod bench``: a fixed suite of benchmark worlds, what each stage costs and achieves.
+"""``ssod bench``: the fixed suite of benchmark houses, what every stage costs and achieves.
 
-The worlds' seeds are the config's ``bench.seeds``, never ones used for tuning. The suite
-measures rendering, reading, mapping, proposals, association and the embedding; figures of a
-capture kind carry it after a dot (``proposals_recall_iou50.grid``), ``.gt`` marks the ground-
-truth proposals beside the default geometric ones. Results go to ``bench.out`` as
-JSON (written atomically) with each figure's target and whether it was met.
+Each house (``bench.seeds``, never used for tuning) is generated with two grid scans (the
+second moves objects) and goes through ``ssod run`` (``tools.pipeline``) as a user's would:
+scan 1 trains, scan 2 tests, poses estimated, under ``BENCH_PRESET``. Its figures are the
+run's metrics and timings and what the pipeline does not compute: the paper's association rule
+over a sweep of IoU thresholds (ground-truth poses), association's rate at 50 proposals a
+frame, and scan 1's object map with ground-truth poses. The first house's scan 1 is also
+captured as a robot tour, mapped by the mapping stage and by its baselines (KISS-ICP alone,
+Open3D RGB-D odometry alone), and timed for rendering and reading; last, mean-shift on 20,000
+embeddings. ``--quick`` is the first house alone, its scans ``bench.quick_frames`` long, no
+tour. Worlds and runs stay under ``houses/<seed>/`` beside the results (a world is reused
+while its config is unchanged; the runs start afresh). Results go to ``bench.out`` as JSON and
+``RESULTS.md`` beside it (both written atomically), each figure with its target and whether
+it was met.
 """
 
 from __future__ import annotations
 
-import dataclasses
-import json
 import platform
+import shutil
 import tempfile
 import time
 import tracemalloc
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
 
 from mapping import imageio
-from mapping.errors import InputError
 from mapping.readers import open_sequence
 from mapping.trajectory import evaluate
 from tools.config import SsodConfig
 from tools.synth.noise import ColourNoise, DepthNoise
-from tools.synth.world import build_world, camera_model, generate_world
+from tools.synth.world import build_world, camera_model, generate_world, load_summary
 
 TARGETS = {
     "render_fps_1core": (">=", 10.0),
@@ -48,7 +55,9 @@ TARGETS = {
     "association_frame_pairs_per_s_50": (">=", 100.0),
     "embedding_retrieval_r1": (">=", 0.60),
     "embedding_r1_vs_untrained": (">=", 2.0),
-    "embedding_train_seconds_2000": ("<=", 300.0),
+    # 2,000 steps of >= 64 crops in <= 5 minutes on 2 cores (issue 4), as a rate: the bench
+    # trains BENCH_PRESET's steps, each the size of the default's.
+    "embedding_steps_per_s": (">=", 2000 / 300),
     "discovery_precision": (">=", 0.95),
     "discovery_recall": (">=", 0.75),
     "ssod_dist_map50_k1": (">=", 0.25),
@@ -63,21 +72,375 @@ TARGETS = {
     "objects_centroid_err_m_median_gt": ("<=", 0.05),
     "objects_centroid_err_m_median_est": ("<=", 0.10),
     "meanshift_20k_seconds": ("<=", 60.0),
+    "suite_minutes": ("<=", 45.0),
+    "suite_minutes_quick": ("<=", 10.0),
 }
-KINDS = ("trajectory", "grid")
 PAPER_SWEEP = (0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7)  # IoU thresholds the paper's rule is run at
 RENDER_FRAMES = 120  # frames timed for the rendering figure
+HOUSES = "houses"
+# A bench figure read from a run: (folder, "metrics" or "timings", dotted key). Folder "" is
+# scan 1's run (training), "test" scan 2's.
+RUN_FIGURES = {
+    "grid_ate_m": ("", "metrics", "mapping.ate_rmse_m"),
+    "grid_extent_m": ("", "metrics", "mapping.extent_m"),
+    "grid_ate_pct_extent": ("", "metrics", "mapping.ate_pct_extent"),
+    "grid_ate_pct_extent_scan2": ("test", "metrics", "mapping.ate_pct_extent"),
+    "grid_poses_fps": ("", "timings", "mapping.poses_fps"),
+    "grid_tsdf_fps": ("", "timings", "mapping.tsdf_fps"),
+    "proposals_recall_iou50": ("", "metrics", "proposals.recall_iou50"),
+    "proposals_per_frame_mean": ("", "metrics", "proposals.per_frame_mean"),
+    "proposals_per_frame_max": ("", "metrics", "proposals.per_frame_max"),
+    "proposals_fps": ("", "timings", "proposals.fps"),
+    "association_gt_precision": ("", "metrics", "association.per_pose_source.gt.precision"),
+    "association_gt_recall": ("", "metrics", "association.per_pose_source.gt.recall"),
+    "association_gt_f1": ("", "metrics", "association.per_pose_source.gt.f1"),
+    "association_estimated_precision": ("", "metrics", "association.precision"),
+    "association_estimated_recall": ("", "metrics", "association.recall"),
+    "association_estimated_f1": ("", "metrics", "association.f1"),
+    "association_pairs": ("", "metrics", "association.pairs"),
+    "association_frame_pairs_per_s": ("", "timings", "association.frame_pairs_per_s"),
+    "embedding_pairs": ("", "metrics", "embedding.pairs"),
+    "embedding_pairs_associated": ("", "metrics", "embedding.pairs_associated"),
+    "embedding_steps": ("", "metrics", "embedding.steps"),
+    "embedding_loss_first_100": ("", "metrics", "embedding.loss_first_100"),
+    "embedding_loss_last_100": ("", "metrics", "embedding.loss_last_100"),
+    "embedding_steps_per_s": ("", "timings", "embedding.steps_per_s"),
+    "embedding_retrieval_r1": ("test", "metrics", "embedding.retrieval_r1"),
+    "embedding_retrieval_r1_untrained": ("test", "metrics", "embedding.retrieval_r1_untrained"),
+    "embedding_retrieval_r1_all_queries": (
+        "test", "metrics", "embedding.retrieval_r1_all_queries"),
+    "embedding_queries": ("test", "metrics", "embedding.queries"),
+    "discovery_precision": ("", "metrics", "discovery.precision"),
+    "discovery_recall": ("", "metrics", "discovery.recall"),
+    "discovery_instances": ("", "metrics", "discovery.instances"),
+    "discovery_clusters": ("", "metrics", "discovery.clusters"),
+    "discovery_precision_all_instances": ("", "metrics", "discovery.precision_all_instances"),
+    "discovery_recall_all_instances": ("", "metrics", "discovery.recall_all_instances"),
+    "discovery_precision_scan2": ("test", "metrics", "discovery.precision"),
+    "discovery_recall_scan2": ("test", "metrics", "discovery.recall"),
+    "ssod_dist_map50_k1": ("test", "metrics", "ssod_dist.map50.k1"),
+    "ssod_dist_map50_k3": ("test", "metrics", "ssod_dist.map50.k3"),
+    "ssod_dist_map50_k5": ("test", "metrics", "ssod_dist.map50.k5"),
+    "ssod_dist_map50_k10": ("test", "metrics", "ssod_dist.map50.k10"),
+    "supervised_map50_k1": ("test", "metrics", "baseline.supervised.map50.k1"),
+    "supervised_map50_k5": ("test", "metrics", "baseline.supervised.map50.k5"),
+    "untrained_map50_k1": ("test", "metrics", "baseline.untrained.map50.k1"),
+    "untrained_map50_k5": ("test", "metrics", "baseline.untrained.map50.k5"),
+    "ssod_cluster_map50": ("test", "metrics", "ssod_cluster.map50"),
+    "ssod_cluster_labels_spent": ("test", "metrics", "ssod_cluster.labels_spent"),
+    "fewshot_seconds": ("test", "timings", "fewshot.seconds"),
+    "objects_count": ("", "metrics", "objects.count"),
+    "objects_merged": ("", "metrics", "objects.merged"),
+    "objects_oversized": ("", "metrics", "objects.oversized"),
+    "objects_instances_seen8": ("", "metrics", "objects.instances_seen8"),
+    "objects_instances_found": ("", "metrics", "objects.instances_found"),
+    "objects_centroid_err_m_median_est": ("", "metrics", "objects.centroid_err_m_median"),
+    "objects_discovery_precision_after_merge": (
+        "", "metrics", "objects.discovery_after_merge.precision"),
+    "objects_discovery_recall_after_merge": (
+        "", "metrics", "objects.discovery_after_merge.recall"),
+    "moved_precision": ("test", "metrics", "moved.precision"),
+    "moved_recall": ("test", "metrics", "moved.recall"),
+    "moved_judged": ("test", "metrics", "moved.judged"),
+}  # fmt: skip
 
 
-def bench_world_config(config: SsodConfig, seed: int):
-    """The synth config of one benchmark world: two scans, each a robot tour and a grid scan
-    of ``bench.frames``."""
+def house_synth(config: SsodConfig, seed: int, frames: int, captures: list[str], scans: int = 2):
+    """The synth config of one benchmark house: ``scans`` scans of ``captures``, each
+    ``frames`` long (the config's camera: 640x480 by default)."""
     synth = config.synth.model_dump()
-    synth.update(seed=seed, scans=2, captures=["trajectory", "grid"])
-    synth["trajectory"]["frames"] = config.bench.frames
-    synth["grid"]["frames"] = config.bench.frames
-    synth["camera"].update(width=640, height=480)
+    synth.update(seed=seed, scans=scans, captures=captures)
+    synth["trajectory"]["frames"] = frames
+    synth["grid"]["frames"] = frames
     return type(config.synth).model_validate(synth)
+
+
+def run_bench(config: SsodConfig, quick: bool = False, progress=None) -> dict:
+    """Run the suite (its first house only where ``quick``); returns (and writes to
+    ``config.bench.out`` and RESULTS.md beside it) the results."""
+    started = time.perf_counter()
+    out = Path(config.bench.out)
+    seeds = config.bench.seeds[:1] if quick else config.bench.seeds
+    frames = config.bench.quick_frames if quick else config.bench.frames
+    worlds = []
+    for n, seed in enumerate(seeds):
+        home = out.parent / HOUSES / str(seed)
+        tick = _prefixed(progress, str(seed))
+        row = {"seed": seed, "frames": frames, **house_rows(home, config, seed, frames, tick)}
+        if not quick and n == 0:
+            row.update(tour_rows(home, config, seed, frames, tick))
+            row.update(speed_rows(home, config, seed, tick))
+        worlds.append(row)
+    with _step(progress, "mean-shift 20k"):
+        suite = {"seed": "all", "meanshift_20k_seconds": meanshift_seconds()}
+    suite["suite_minutes_quick" if quick else "suite_minutes"] = (
+        time.perf_counter() - started
+    ) / 60
+    worlds.append(suite)
+    results = {
+        "form": "quick" if quick else "full",
+        "machine": {
+            "python": platform.python_version(),
+            "cpu": platform.processor() or platform.machine(),
+            "cores": _cores(),
+        },
+        "worlds": worlds,
+        "summary": _summary(worlds),
+    }
+    out.parent.mkdir(parents=True, exist_ok=True)
+    imageio.atomic_write_text(out, _json(results))
+    imageio.atomic_write_text(out.with_name(RESULTS_MD), results_markdown(results))
+    return results
+
+
+def _prefixed(progress, prefix: str):
+    if progress is None:
+        return None
+    return lambda task, done=0, total=1, note="": progress(f"{prefix} {task}", done, total, note)
+
+
+@contextmanager
+def _step(progress, task: str):
+    """A one-step task on the progress display: shown while it runs, done when it ends."""
+    if progress:
+        progress(task, 0, 1)
+    yield
+    if progress:
+        progress(task, 1, 1)
+
+
+def _cores() -> int:
+    import os
+
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+
+
+def _json(results: dict) -> str:
+    import json
+
+    from tools.runs import finite
+
+    return json.dumps(finite(results), indent=2)
+
+
+def house_world(folder: Path, cfg, progress) -> tuple[dict, object]:
+    """The house's world in ``folder``, generated unless the same config made it; the figures
+    of its making."""
+    started = time.perf_counter()
+    summary = load_summary(folder, cfg)
+    reused = summary is not None
+    if not reused:
+        shutil.rmtree(folder, ignore_errors=True)
+        summary = generate_world(folder, cfg, progress)
+    row = {"world_reused": reused, "rooms": summary.rooms, "instances": len(summary.instances)}
+    if not reused:
+        row["world_seconds"] = time.perf_counter() - started
+    return row, summary
+
+
+def house_rows(home: Path, config: SsodConfig, seed: int, frames: int, progress) -> dict:
+    """One house's two grid scans through ``ssod run`` (estimated poses) and the figures the
+    pipeline does not compute itself."""
+    from tools import pipeline
+
+    row, _ = house_world(home / "world", house_synth(config, seed, frames, ["grid"]), progress)
+    run = home / "run"
+    shutil.rmtree(run, ignore_errors=True)  # afresh: a stage left by older code would pass
+    world = home / "world"
+    started = time.perf_counter()
+    result = pipeline.run(world / "grid_1", run, config, test_seq=world / "grid_2",
+                          progress=progress)  # fmt: skip
+    row["pipeline_seconds"] = time.perf_counter() - started
+    row.update({f"stage_seconds_{name}": s for name, _, s in result["stages"]})
+    row.update(run_figures(run))
+    row.update(association_rows(run, config, progress))
+    row.update(gt_object_rows(run, config, progress))
+    return row
+
+
+def run_figures(run: Path) -> dict:
+    """``RUN_FIGURES`` of a finished run and the figures made of them."""
+    from tools.pipeline import TEST
+    from tools.runs import lookup, read_metrics, read_timings
+
+    files = {
+        (folder, kind): (read_metrics if kind == "metrics" else read_timings)(run / folder)
+        for folder in ("", TEST)
+        for kind in ("metrics", "timings")
+    }
+    row = {key: lookup(files[(f, kind)], dotted) for key, (f, kind, dotted) in RUN_FIGURES.items()}
+    row["discovery_sweep"] = [
+        [s["bandwidth"], s["precision"], s["recall"]]
+        for s in lookup(files[("", "metrics")], "discovery.sweep") or []
+    ]
+    row.update(derived_figures(row))
+    return row
+
+
+def derived_figures(row: dict) -> dict:
+    """The ratios and differences the targets judge, from a house's figures (None where an
+    operand is)."""
+
+    def ratio(a, b):
+        return None if row.get(a) is None or not row.get(b) else row[a] / row[b]
+
+    def minus(a, b):
+        return None if row.get(a) is None or row.get(b) is None else row[a] - row[b]
+
+    dist = [row.get(f"ssod_dist_map50_k{k}") for k in (1, 3, 5, 10)]
+    dist = [v for v in dist if v is not None]
+    return {
+        "association_f1_gap_estimated": minus("association_gt_f1", "association_estimated_f1"),
+        "embedding_r1_vs_untrained": ratio(
+            "embedding_retrieval_r1", "embedding_retrieval_r1_untrained"
+        ),
+        "ssod_dist_k1_vs_supervised": ratio("ssod_dist_map50_k1", "supervised_map50_k1"),
+        "ssod_dist_rises_with_k": min((b - a for a, b in zip(dist, dist[1:])), default=None),
+        "ssod_cluster_minus_dist_k5": minus("ssod_cluster_map50", "ssod_dist_map50_k5"),
+        "objects_found_share": ratio("objects_instances_found", "objects_instances_seen8"),
+    }
+
+
+def association_rows(run: Path, config: SsodConfig, progress=None) -> dict:
+    """The paper's rule with ground-truth poses over ``PAPER_SWEEP``'s IoU thresholds, the
+    precision the improved rule gains over it at equal or better recall, and the improved
+    rule's rate at about 50 proposals a frame.
+
+    One association at the lowest threshold gives the whole sweep: the paper's matching takes
+    pairs greedily, highest IoU first, so the pairs above a higher threshold are those of the
+    lowest one above it (``paper_sweep``)."""
+    from perception.association import AssociationRule
+    from perception.table import PROPOSALS, ProposalTable
+    from tools import perception_stage as stage
+    from tools.runs import lookup, read_metrics, run_sequence
+
+    seq = run_sequence(run, config)
+    table = ProposalTable.read(run / PROPOSALS, len(seq))
+    views = stage.depth_views(
+        seq, [seq.pose(i) for i in range(len(seq))], config.perception.association.depth_width
+    )
+    with _step(progress, "paper's rule"):
+        outcome = stage.associate_views(views, table, config.perception, AssociationRule.paper())
+        sweep = paper_sweep(outcome, table)
+    gt = lookup(read_metrics(run), "association.per_pose_source.gt") or {}
+    paper = sweep[0]
+    row = {
+        "association_paper_gt_precision": paper[1],
+        "association_paper_gt_recall": paper[2],
+        "association_paper_sweep": sweep,
+    }
+    # The paper's best precision at a recall no lower than the improved rule's.
+    rivals = [p for _, p, r in sweep if p is not None and r is not None
+              and gt.get("recall") is not None and r >= gt["recall"]]  # fmt: skip
+    row["association_precision_gain_vs_paper"] = (
+        gt["precision"] - max(rivals) if rivals and gt.get("precision") is not None else None
+    )
+    row["association_frame_pairs_per_s_50"] = pairs_per_second_at(views, config)
+    return row
+
+
+def paper_sweep(outcome, table, thresholds=PAPER_SWEEP) -> list[tuple[float, float, float]]:
+    """(threshold, precision, recall) of the paper's rule at each of ``thresholds`` from its
+    ``outcome`` at the lowest of them."""
+    from perception.evaluation import association_scores
+
+    sweep = []
+    for threshold in thresholds:
+        pairs = outcome.pairs.subset(outcome.pairs.iou > threshold)
+        scores = association_scores(pairs, outcome.frame_pairs, table)
+        sweep.append((threshold, scores["precision"], scores["recall"]))
+    return sweep
+
+
+def gt_object_rows(run: Path, config: SsodConfig, progress=None) -> dict:
+    """Scan 1's object map again with the ground truth's poses, in a copy of the run beside
+    it: what the object map costs the estimated poses."""
+    from tools.config import with_overrides
+    from tools.objects_stage import object_map
+
+    copy = run.with_name(run.name + "_gtposes")
+    shutil.rmtree(copy, ignore_errors=True)
+    leave = shutil.ignore_patterns("checkpoints", "test", "report", "objects", "mesh.ply",
+                                   "object_map.ply", "report.html")  # fmt: skip
+    shutil.copytree(run, copy, ignore=leave)
+    with _step(progress, "objects, gt poses"):
+        gt = object_map(copy, with_overrides(config, "objects", poses="gt"))
+    return {
+        "objects_count_gt": gt["count"],
+        "objects_found_share_gt": (
+            gt["instances_found"] / gt["instances_seen8"] if gt.get("instances_seen8") else None
+        ),
+        "objects_centroid_err_m_median_gt": gt.get("centroid_err_m_median"),
+    }
+
+
+def tour_rows(home: Path, config: SsodConfig, seed: int, frames: int, progress) -> dict:
+    """Scan 1 of the house as a robot tour (loops, no move pointers): the mapping stage's ATE
+    beside its baselines'."""
+    from tools.mapping_stage import run
+
+    cfg = house_synth(config, seed, frames, ["trajectory"], scans=1)
+    row, _ = house_world(home / "tour", cfg, progress)
+    row = {f"tour_{k}": v for k, v in row.items()}
+    seq = open_sequence(home / "tour" / "trajectory_1")
+    out = home / "tour_run"
+    shutil.rmtree(out, ignore_errors=True)
+    with _step(progress, "tour mapping"):
+        m = run(seq, out, config).metrics["mapping"]
+    row.update({
+        "map_ate_m": m["ate_rmse_m"],
+        "map_ate_pct_path": m["ate_pct_path"],
+        "map_path_m": m["path_length_m"],
+        "map_loops": m["loops_accepted"],
+        "map_odometry_fps": m["odometry_fps"],
+        "map_poses_fps": m["poses_fps"],
+        "map_tsdf_fps": m["tsdf_fps"],
+        "map_fps": m["fps"],
+    })  # fmt: skip
+    with _step(progress, "tour baselines"):
+        row.update(baseline_rows(seq, config, m["path_length_m"]))
+    best = min((v for k, v in row.items() if k.startswith("baseline_") and v is not None),
+               default=None)  # fmt: skip
+    row["map_vs_best_baseline"] = None if best is None else m["ate_pct_path"] / best
+    return row
+
+
+def baseline_rows(seq, config: SsodConfig, path_m: float) -> dict:
+    """ATE (% of the path) of the mapping baselines on the tour: KISS-ICP alone (its defaults,
+    and tuned for depth) and Open3D RGB-D odometry alone."""
+    gt = [seq.pose(i) for i in range(len(seq))]
+    baselines = {
+        "kiss_default": _kiss_in_subprocess(seq.path, tuned=False),
+        "kiss_tuned": _kiss_in_subprocess(seq.path, tuned=True),
+        "rgbd_alone": rgbd_alone(seq, config.mapping.odometry.width),
+    }
+    row = {}
+    for name, poses in baselines.items():
+        if poses is None:
+            row[f"baseline_{name}_ate_pct_path"] = None
+            continue
+        ate = evaluate(seq.timestamps, poses, seq.timestamps, gt).ate_rmse_m
+        row[f"baseline_{name}_ate_pct_path"] = 100 * ate / path_m
+    return row
+
+
+def speed_rows(home: Path, config: SsodConfig, seed: int, progress) -> dict:
+    """Rendering on one core and both readers, on the house's tour."""
+    frames = config.bench.frames
+    cfg = house_synth(config, seed, frames, ["trajectory"], scans=1)
+    with _step(progress, "render 1 core"):
+        row = {"render_fps_1core": render_fps_one_core(cfg, min(RENDER_FRAMES, frames))}
+    scene = home / "tour" / "trajectory_1"
+    for fmt in ("avd", "tum"):
+        fps, peak_half, peak_full = read_fps(scene, fmt)
+        row[f"read_fps_{fmt}"] = fps
+        row[f"read_peak_mb_half_{fmt}"] = peak_half
+        row[f"read_peak_mb_full_{fmt}"] = peak_full
+    row["read_peak_growth"] = max(
+        row[f"read_peak_mb_full_{f}"] / max(row[f"read_peak_mb_half_{f}"], 1e-9)
+        for f in ("avd", "tum")
+    )
+    return row
 
 
 def render_fps_one_core(cfg, frames: int) -> float:
@@ -117,63 +480,6 @@ def read_fps(folder: Path, fmt: str) -> tuple[float, float, float]:
     return len(seq) / elapsed, peak_half, peak_full
 
 
-def run_bench(config: SsodConfig, progress=None) -> dict:
-    """Run the suite; returns (and writes to ``config.bench.out``) the results."""
-    worlds = []
-    for seed in config.bench.seeds:
-        cfg = bench_world_config(config, seed)
-        if progress:
-            progress(f"world {seed}: rendering on one core")
-        row = {"seed": seed, "frames": config.bench.frames}
-        row["render_fps_1core"] = render_fps_one_core(cfg, min(RENDER_FRAMES, config.bench.frames))
-        with tempfile.TemporaryDirectory(prefix="ssod-bench-") as tmp:
-            if progress:
-                progress(f"world {seed}: writing")
-            started = time.perf_counter()
-            summary = generate_world(Path(tmp) / "world", cfg)
-            row["generate_fps_all_cores"] = summary.frames / (time.perf_counter() - started)
-            scene = Path(tmp) / "world" / "trajectory_1"
-            for fmt in ("avd", "tum"):
-                if progress:
-                    progress(f"world {seed}: reading as {fmt}")
-                fps, peak_half, peak_full = read_fps(scene, fmt)
-                row[f"read_fps_{fmt}"] = fps
-                row[f"read_peak_mb_half_{fmt}"] = peak_half
-                row[f"read_peak_mb_full_{fmt}"] = peak_full
-            row["read_peak_growth"] = max(
-                row[f"read_peak_mb_full_{f}"] / max(row[f"read_peak_mb_half_{f}"], 1e-9)
-                for f in ("avd", "tum")
-            )
-            if progress:
-                progress(f"world {seed}: mapping and its baselines")
-            runs = Path(tmp) / "runs"
-            row.update(mapping_rows(open_sequence(scene), config, runs / "trajectory_1"))
-            if progress:
-                progress(f"world {seed}: grid scan poses")
-            grid = open_sequence(Path(tmp) / "world" / "grid_1")
-            row.update(grid_rows(grid, config, runs / "grid_1"))
-            for kind in KINDS:
-                row.update(perception_rows(Path(tmp) / "world", runs, kind, config, progress, seed))
-        worlds.append(row)
-    if progress:
-        progress("mean-shift on 20,000 embeddings")
-    timing = {"meanshift_20k_seconds": meanshift_seconds()}
-    worlds.append({"seed": "all", **timing})
-    results = {
-        "machine": {
-            "python": platform.python_version(),
-            "cpu": platform.processor() or platform.machine(),
-        },
-        "worlds": worlds,
-        "summary": _summary(worlds),
-    }
-    out = Path(config.bench.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    imageio.atomic_write_text(out, json.dumps(results, indent=2))
-    imageio.atomic_write_text(out.with_name(RESULTS_MD), results_markdown(results))
-    return results
-
-
 RESULTS_MD = "RESULTS.md"
 # The tables of RESULTS.md, in the paper's order, each the figures whose names start so.
 SECTIONS = (
@@ -186,14 +492,19 @@ SECTIONS = (
         ("ssod_", "supervised_", "untrained_"),
     ),
     ("The object map and what moved", ("objects_", "moved_")),
-    ("Rendering, reading and mean-shift", ("render_", "generate_", "read_", "meanshift_")),
+    ("The houses", ("rooms", "instances", "frames", "world_", "tour_world")),
+    ("Time", ("stage_seconds_", "pipeline_", "fewshot_")),
+    ("Rendering and reading", ("render_", "read_")),
 )
 
 
 def results_markdown(results: dict) -> str:
-    """``RESULTS.md``: the results' scalar figures as tables by stage, one column per world,
-    each with its target and whether every world met it."""
+    """``RESULTS.md``: the houses' scalar figures as tables by stage, one column per house and
+    their mean, each with its target and whether every house met it; the suite's own figures
+    last."""
     worlds = results["worlds"]
+    houses = [w for w in worlds if w["seed"] != "all"]
+    suite = [w for w in worlds if w["seed"] == "all"]
     lines = [
         "# ssod benchmark results",
         "",
@@ -201,35 +512,43 @@ def results_markdown(results: dict) -> str:
         "Dataset: the figures are laid out like the paper's tables, but the data differ, so they",
         "are not the paper's numbers. Written by `ssod bench` with `results.json` beside it.",
         "",
-        f"Machine: {results.get('machine', {})}",
+        f"Form: {results.get('form', 'full')}. Machine: {results.get('machine', {})}",
     ]
-    head = ["figure", *[_column(w["seed"]) for w in worlds], "target", "met"]
-    scalar, shown = _scalar_keys(worlds), set()
+    head = ["figure", *[f"house {w['seed']}" for w in houses]]
+    head += ["mean"] if len(houses) > 1 else []
+    scalar, shown = _scalar_keys(houses), set()
     for title, prefixes in SECTIONS:
         keys = [k for k in scalar if k.startswith(prefixes) and k not in shown]
-        if not keys:
-            continue
-        shown.update(keys)
-        lines += ["", f"## {title}", "", "| " + " | ".join(head) + " |",
-                  "|" + " --- |" * len(head)]  # fmt: skip
-        for key in keys:
-            rule = TARGETS.get(key.split(".")[0])
-            verdicts = [target_met(key, w.get(key)) for w in worlds]
-            verdicts = [v for v in verdicts if v is not None]
-            met = all(verdicts) if verdicts else None
-            cells = [_cell(w.get(key)) for w in worlds]
-            target = f"{rule[0]} {rule[1]}" if rule else ""
-            verdict = "" if met is None else ("yes" if met else "**no**")
-            lines.append("| " + " | ".join([f"`{key}`", *cells, target, verdict]) + " |")
+        if keys:
+            shown.update(keys)
+            lines += _table(title, head, keys, houses, len(houses) > 1)
+    if suite:
+        lines += _table("The suite", ["figure", "value"], _scalar_keys(suite), suite, False)
     return "\n".join(lines) + "\n"
 
 
-def _column(seed) -> str:
-    return "all worlds" if seed == "all" else f"world {seed}"
+def _table(title: str, head: list[str], keys: list[str], rows: list[dict], mean: bool):
+    head = [*head, "target", "met"]
+    lines = ["", f"## {title}", "", "| " + " | ".join(head) + " |", "|" + " --- |" * len(head)]
+    for key in keys:
+        rule = TARGETS.get(key)
+        verdicts = [v for v in (target_met(key, r.get(key)) for r in rows) if v is not None]
+        cells = [_cell(r.get(key)) for r in rows]
+        cells += [_cell(mean_of(r.get(key) for r in rows))] if mean else []
+        target = f"{rule[0]} {rule[1]:.4g}" if rule else ""
+        verdict = "" if not verdicts else ("yes" if all(verdicts) else "**no**")
+        lines.append("| " + " | ".join([f"`{key}`", *cells, target, verdict]) + " |")
+    return lines
+
+
+def mean_of(values) -> float | None:
+    """The mean of the numbers among ``values`` (flags and None left out; None if none)."""
+    numbers = [v for v in values if isinstance(v, (int, float)) and not isinstance(v, bool)]
+    return float(np.mean(numbers)) if numbers else None
 
 
 def _scalar_keys(worlds: list[dict]) -> list[str]:
-    """Every world's figure names in first-seen order, the sweeps and curves left out."""
+    """Every house's figure names in first-seen order, the sweeps and curves left out."""
     keys = dict.fromkeys(
         k for w in worlds for k, v in w.items() if k != "seed" and not isinstance(v, (list, dict))
     )
@@ -245,211 +564,27 @@ def _cell(value) -> str:
 
 
 def target_met(key: str, value) -> bool | None:
-    """Whether ``value`` of figure ``key`` (``base.kind...``) meets its target (None: none)."""
-    rule = TARGETS.get(key.split(".")[0])
-    if rule is None or not isinstance(value, (int, float)):
+    """Whether ``value`` of figure ``key`` meets its target (None: no target or no value)."""
+    rule = TARGETS.get(key)
+    if rule is None or not isinstance(value, (int, float)) or isinstance(value, bool):
         return None
     op, target = rule
     return bool({">=": value >= target, ">": value > target, "<=": value <= target}[op])
 
 
 def _summary(worlds: list[dict]) -> dict:
-    """Per target: the worst value over the worlds (and capture kinds, for the perception
-    figures, which come per kind as ``<key>.<kind>``) and whether it meets the target. The
-    targets hold for the default proposals; the ``.gt`` figures are reported beside them."""
+    """Per target the suite measured: the worst value over the houses, the mean, and whether
+    the worst meets it (None where no house has a value: a house without the figure's input,
+    or the quick form)."""
     out = {}
     for key, (op, target) in TARGETS.items():
-        values = [
-            w[k]
-            for w in worlds
-            for k in w
-            if (k == key or k.startswith(key + ".")) and not k.endswith(".gt")
-        ]
-        values = [v for v in values if v is not None]
-        if not values:
-            out[key] = {"worst": None, "target": f"{op} {target}", "met": False}
+        values = [w[key] for w in worlds if w.get(key) is not None]
+        if not any(key in w for w in worlds):
             continue
-        worst = min(values) if op in (">=", ">") else max(values)
-        met = {">=": worst >= target, ">": worst > target, "<=": worst <= target}[op]
-        out[key] = {"worst": worst, "target": f"{op} {target}", "met": bool(met)}
+        worst = (min(values) if op in (">=", ">") else max(values)) if values else None
+        out[key] = {"worst": worst, "mean": mean_of(values), "target": f"{op} {target:.4g}",
+                    "met": target_met(key, worst)}  # fmt: skip
     return out
-
-
-def mapping_rows(seq, config: SsodConfig, out: Path) -> dict:
-    """ATE of the mapping stage and of the baselines on one tour, and the stage's speeds."""
-    from tools.mapping_stage import run
-
-    outcome = run(seq, out, config)
-    m = outcome.metrics["mapping"]
-    gt = [seq.pose(i) for i in range(len(seq))]
-    row = {
-        "map_ate_m": m["ate_rmse_m"],
-        "map_ate_pct_path": m["ate_pct_path"],
-        "map_path_m": m["path_length_m"],
-        "map_loops": m["loops_accepted"],
-        "map_odometry_fps": m["odometry_fps"],
-        "map_poses_fps": m["poses_fps"],
-        "map_tsdf_fps": m["tsdf_fps"],
-        "map_fps": m["fps"],
-    }
-    baselines = {
-        "kiss_default": _kiss_in_subprocess(seq.path, tuned=False),
-        "kiss_tuned": _kiss_in_subprocess(seq.path, tuned=True),
-        "rgbd_alone": rgbd_alone(seq, config.mapping.odometry.width),
-    }
-    for name, poses in baselines.items():
-        ate = (
-            None
-            if poses is None
-            else evaluate(seq.timestamps, poses, seq.timestamps, gt).ate_rmse_m
-        )
-        row[f"baseline_{name}_ate_pct_path"] = (
-            None if ate is None else 100 * ate / m["path_length_m"]
-        )
-    best = min(
-        (v for k, v in row.items() if k.startswith("baseline_") and v is not None), default=None
-    )
-    row["map_vs_best_baseline"] = None if best is None else m["ate_pct_path"] / best
-    return row
-
-
-def grid_rows(seq, config: SsodConfig, out: Path) -> dict:
-    """ATE of the grid-scan poses (move pointers, nominal moves as guesses) against the extent;
-    the mapping stage's run folder is kept for the perception rows."""
-    from tools.mapping_stage import run
-
-    m = run(seq, out, config).metrics["mapping"]
-    return {
-        "grid_ate_m": m["ate_rmse_m"],
-        "grid_extent_m": m["extent_m"],
-        "grid_ate_pct_extent": m["ate_pct_extent"],
-        "grid_poses_fps": m["poses_fps"],
-    }
-
-
-def perception_rows(world: Path, runs: Path, kind: str, config: SsodConfig, progress, seed):
-    """Proposals, association and embedding of one capture kind, geometric and gt proposals.
-
-    Scan 1's run folder holds the mapping stage's estimated poses: association is scored with
-    them and with the ground truth; the embedder trains on the pairs from estimated poses (what
-    a user without poses gets) and scan 2 is the retrieval's query against scan 1.
-    """
-    import shutil
-
-    from tools import perception_stage as stage
-    from tools.config import with_overrides
-    from tools.runs import start_run
-
-    row = {}
-    for source in ("geometric", "gt"):
-        cfg = with_overrides(config, "perception.proposals", source=source)
-        tag = f"{kind}.{source}" if source != "geometric" else kind
-        scan1, scan2 = runs / f"{kind}_1_{source}", runs / f"{kind}_2_{source}"
-        shutil.copytree(runs / f"{kind}_1", scan1)
-        start_run(scan2, world / f"{kind}_2")
-        if progress:
-            progress(f"world {seed}: {kind} perception, {source} proposals")
-        p = stage.propose(scan1, cfg)
-        stage.propose(scan2, cfg)
-        row[f"proposals_recall_iou50.{tag}"] = p["recall_iou50"]
-        row[f"proposals_per_frame_mean.{tag}"] = p["per_frame_mean"]
-        row[f"proposals_per_frame_max.{tag}"] = p["per_frame_max"]
-        if source == "geometric":
-            row[f"proposals_fps.{tag}"] = p["fps"]
-        row.update(association_rows(scan1, cfg, tag))
-        if source == "gt" and not config.bench.embedding_gt:
-            continue  # the embedder on annotated boxes is an optional reference
-        try:
-            t = stage.train(scan1, cfg)
-        except InputError as err:  # a capture too short to associate anything
-            row[f"embedding_skipped.{tag}"] = str(err)
-            continue
-        e = stage.embed(scan2, cfg, model_path=scan1 / stage.EMBEDDER, gallery=scan1)
-        row[f"embedding_retrieval_r1.{tag}"] = e["retrieval_r1"]
-        row[f"embedding_retrieval_r1_untrained.{tag}"] = e["retrieval_r1_untrained"]
-        r1, r0 = e["retrieval_r1"], e["retrieval_r1_untrained"]
-        row[f"embedding_r1_vs_untrained.{tag}"] = r1 / r0 if r1 is not None and r0 else None
-        row[f"embedding_queries.{tag}"] = e.get("queries")
-        row[f"embedding_queries_all.{tag}"] = e.get("queries_all")
-        row[f"embedding_retrieval_r1_all_queries.{tag}"] = e["retrieval_r1_all_queries"]
-        row[f"embedding_retrieval_r1_untrained_all_queries.{tag}"] = e[
-            "retrieval_r1_untrained_all_queries"
-        ]
-        row[f"embedding_loss_first_last_100.{tag}"] = [t["loss_first_100"], t["loss_last_100"]]
-        row[f"embedding_steps_per_s.{tag}"] = t["steps_per_s"]
-        row[f"embedding_pairs.{tag}"] = t["pairs"]
-        row[f"embedding_pairs_associated.{tag}"] = t["pairs_associated"]
-        if t["steps"] == 2000:
-            row[f"embedding_train_seconds_2000.{tag}"] = t["train_seconds"]
-        if source == "geometric":
-            if progress:
-                progress(f"world {seed}: {kind} discovery, few-shot detection, objects")
-            row.update(discovery_rows(scan1, scan2, cfg, kind))
-    return row
-
-
-def discovery_rows(scan1: Path, scan2: Path, config: SsodConfig, kind: str) -> dict:
-    """Discovery on scan 1, few-shot detection from scan 1 to scan 2, the object maps of both
-    (scan 1 with its estimated and with ground-truth poses) and what moved between them."""
-    import shutil
-
-    from tools import perception_stage as stage
-    from tools.config import with_overrides
-    from tools.discovery_stage import discover
-    from tools.fewshot_stage import fewshot
-    from tools.objects_stage import moved, object_map
-
-    row = {}
-    stage.embed(scan1, config)
-    d = discover(scan1, config)
-    row[f"discovery_precision.{kind}"] = d.get("precision")
-    row[f"discovery_recall.{kind}"] = d.get("recall")
-    row[f"discovery_clusters.{kind}"] = d["clusters"]
-    row[f"discovery_instances.{kind}"] = d.get("instances")
-    row[f"discovery_precision_all_instances.{kind}"] = d.get("precision_all_instances")
-    row[f"discovery_recall_all_instances.{kind}"] = d.get("recall_all_instances")
-    row[f"discovery_sweep.{kind}"] = [
-        [s["bandwidth"], s["precision"], s["recall"]] for s in d.get("sweep", [])
-    ]
-    f = fewshot(scan1, scan2, config)
-    dist, sup = f["ssod_dist"]["map50"], f["baseline"]["supervised"]["map50"]
-    for k, v in dist.items():
-        row[f"ssod_dist_map50_{k}.{kind}"] = v
-        row[f"supervised_map50_{k}.{kind}"] = sup.get(k)
-    for k, v in f["baseline"]["untrained"]["map50"].items():
-        row[f"untrained_map50_{k}.{kind}"] = v
-    if dist.get("k1") is not None and sup.get("k1"):
-        row[f"ssod_dist_k1_vs_supervised.{kind}"] = dist["k1"] / sup["k1"]
-    ks = sorted(dist, key=lambda k: int(k[1:]))
-    row[f"ssod_dist_rises_with_k.{kind}"] = min(
-        (dist[b] - dist[a] for a, b in zip(ks, ks[1:])), default=None
-    )
-    cluster = f["ssod_cluster"]
-    row[f"ssod_cluster_map50.{kind}"] = cluster["map50"]
-    row[f"ssod_cluster_labels_spent.{kind}"] = cluster["labels_spent"]
-    if cluster["map50"] is not None and dist.get("k5") is not None:
-        row[f"ssod_cluster_minus_dist_k5.{kind}"] = cluster["map50"] - dist["k5"]
-    row[f"ssod_dist_per_category_k5.{kind}"] = f["ssod_dist"]["per_category"].get("k5")
-    row[f"fewshot_seconds.{kind}"] = f["fewshot"]["seconds"]
-    est = object_map(scan1, config)
-    truth = scan1.with_name(scan1.name + "_gtposes")
-    shutil.copytree(scan1, truth)
-    gt_config = with_overrides(config, "objects", poses="gt")
-    gt = object_map(truth, gt_config)
-    row[f"objects_count.{kind}"] = gt["count"]
-    row[f"objects_merged.{kind}"] = gt["merged"]
-    if gt.get("instances_seen8"):
-        row[f"objects_found_share.{kind}"] = gt["instances_found"] / gt["instances_seen8"]
-    row[f"objects_centroid_err_m_median_gt.{kind}"] = gt.get("centroid_err_m_median")
-    row[f"objects_centroid_err_m_median_est.{kind}"] = est.get("centroid_err_m_median")
-    row[f"objects_discovery_after_merge.{kind}"] = gt.get("discovery_after_merge")
-    discover(scan2, config)
-    object_map(scan2, gt_config)
-    m = moved(truth, scan2, config)
-    row[f"moved_precision.{kind}"] = m.get("precision")
-    row[f"moved_recall.{kind}"] = m.get("recall")
-    row[f"moved_judged.{kind}"] = m.get("judged")
-    return row
 
 
 def meanshift_seconds(count: int = 20000, dim: int = 128, bandwidth: float = 0.6) -> float:
@@ -469,54 +604,7 @@ def meanshift_seconds(count: int = 20000, dim: int = 128, bandwidth: float = 0.6
     return time.perf_counter() - started
 
 
-def association_rows(run: Path, config: SsodConfig, tag: str) -> dict:
-    """The association stage's figures, the paper's rule at its threshold and over a sweep of
-    thresholds (the precision the improved rule gains at equal or better recall), and the rate
-    at about 50 proposals a frame."""
-    from perception.association import AssociationRule
-    from perception.table import PROPOSALS, ProposalTable
-    from tools import perception_stage as stage
-    from tools.runs import run_sequence
-
-    a = stage.associate_run(run, config)
-    gt, estimated = a["per_pose_source"]["gt"], a
-    row = {
-        f"association_gt_precision.{tag}": gt["precision"],
-        f"association_gt_recall.{tag}": gt["recall"],
-        f"association_gt_f1.{tag}": gt["f1"],
-        f"association_estimated_f1.{tag}": estimated["f1"],
-        f"association_estimated_precision.{tag}": estimated["precision"],
-        f"association_estimated_recall.{tag}": estimated["recall"],
-        f"association_estimated_pairs.{tag}": estimated["pairs"],
-        f"association_f1_gap_estimated.{tag}": (
-            None if gt["f1"] is None or estimated["f1"] is None else gt["f1"] - estimated["f1"]
-        ),
-        f"association_pairs.{tag}": gt["pairs"],
-    }
-    seq = run_sequence(run, config)
-    table = ProposalTable.read(run / PROPOSALS, len(seq))
-    views = stage.depth_views(
-        seq, [seq.pose(i) for i in range(len(seq))], config.perception.association.depth_width
-    )
-    sweep = []
-    for threshold in PAPER_SWEEP:
-        rule = dataclasses.replace(AssociationRule.paper(), min_iou=threshold)
-        scores = stage.associate_views(views, table, config.perception, rule).scores
-        sweep.append((threshold, scores["precision"], scores["recall"]))
-    paper = sweep[0]
-    row[f"association_paper_gt_precision.{tag}"] = paper[1]
-    row[f"association_paper_gt_recall.{tag}"] = paper[2]
-    row[f"association_paper_sweep.{tag}"] = sweep
-    # The paper's best precision at a recall no lower than the improved rule's.
-    rivals = [p for _, p, r in sweep if p is not None and r is not None and r >= gt["recall"]]
-    row[f"association_precision_gain_vs_paper.{tag}"] = (
-        gt["precision"] - max(rivals) if rivals and gt["precision"] is not None else None
-    )
-    row[f"association_frame_pairs_per_s_50.{tag}"] = pairs_per_second_at(views, table, config)
-    return row
-
-
-def pairs_per_second_at(views, table, config: SsodConfig, per_frame: int = 50) -> float:
+def pairs_per_second_at(views, config: SsodConfig, per_frame: int = 50) -> float:
     """Frame pairs/s of the improved rule with ``per_frame`` random boxes in every frame."""
     from perception.association import associate
     from tools import perception_stage as stage

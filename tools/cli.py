@@ -20,6 +20,7 @@ from rich.table import Table
 
 from mapping.errors import InputError
 from tools.config import (
+    BENCH_PRESET,
     DEMO_PRESET,
     SsodConfig,
     commented_yaml,
@@ -722,25 +723,27 @@ def bench_command(
     out: Annotated[
         Path | None, typer.Option("--out", help="Results file (default: config).")
     ] = None,
-    frames: Annotated[
-        int | None, typer.Option("--frames", help="Frames per benchmark world.")
-    ] = None,
+    frames: Annotated[int | None, typer.Option("--frames", help="Frames of each scan.")] = None,
     quick: Annotated[
-        bool, typer.Option("--quick", help="The first world of the suite only.")
+        bool,
+        typer.Option("--quick", help="The first house only, bench.quick_frames a scan, no tour."),
     ] = False,
 ) -> None:
-    """Run the benchmark suite and print what each stage costs and achieves; results.json
-    and RESULTS.md (tables by stage) are written."""
-    from tools.bench import TARGETS, run_bench
+    """Run the benchmark suite (three houses, each through `ssod run`, the baselines and a
+    robot tour); results.json and RESULTS.md (tables by stage) are written."""
+    from tools.bench import run_bench
 
-    config = with_overrides(_config(), "bench", out=str(out) if out else None, frames=frames)
-    if quick:
-        config = with_overrides(config, "bench", seeds=config.bench.seeds[:1])
-    results = run_bench(config, progress=lambda msg: errors.print(f"[dim]{msg}[/]"))
-    console.print(f"results: {config.bench.out} and RESULTS.md beside it")
-    missed = [k for k in TARGETS if not results["summary"][k]["met"]]
+    config = with_overrides(load_config(State.config_path, BENCH_PRESET), "bench",
+                            out=str(out) if out else None,
+                            **{"quick_frames" if quick else "frames": frames})  # fmt: skip
+    results = _run_stage(run_bench, config, quick=quick)
+    suite = results["worlds"][-1]
+    minutes = suite.get("suite_minutes", suite.get("suite_minutes_quick"))
+    console.print(f"bench took {minutes:.1f} min; results: {escape(str(config.bench.out))} "
+                  "and RESULTS.md beside it")  # fmt: skip
+    missed = [k for k, v in results["summary"].items() if v["met"] is False]
     if missed:
-        console.print(f"[red]targets missed:[/] {escape(str(missed))}")
+        console.print(f"[red]targets missed:[/] {escape(', '.join(missed))}")
 
 
 def _figure(value: object) -> str:

@@ -161,15 +161,11 @@ class BenchConfig(Section):
     """The fixed benchmark suite (``ssod bench``): worlds never used for tuning."""
 
     seeds: list[int] = Field(
-        default_factory=lambda: [9001, 9002], description="Seeds of the benchmark worlds."
+        default_factory=lambda: [9001, 9002, 9003], description="Seeds of the benchmark houses."
     )
-    frames: int = Field(300, ge=10, description="Frames of each benchmark world's robot tour.")
+    frames: int = Field(300, ge=10, description="Frames of each scan (grid scans and tours).")
+    quick_frames: int = Field(150, ge=10, description="Frames of each scan in `--quick`.")
     out: Path = Field(Path("bench/results.json"), description="Where the results are written.")
-    embedding_gt: bool = Field(
-        False,
-        description="Also train and score the embedder on annotated boxes (a reference beside"
-        " the geometric proposals; adds one training per capture kind and world).",
-    )
 
 
 class OdometryConfig(Section):
@@ -607,22 +603,30 @@ def _merged(base: dict, over: dict) -> dict:
     return out
 
 
-# What ``ssod demo`` changes from the defaults so the whole pipeline fits in ten minutes on two
-# cores (the README's figure); a --config file goes over it.
-DEMO_PRESET: dict = {
-    # Each scan's grid capture: the robot looks around at every place; the tour sees a few
-    # rooms only. House 23 (two rooms, 32 instances) was picked among seeds 1-40 by how many
-    # object views over the paper's size filter its grid scans hold (a projection count, then
-    # the rendered annotations), with 300 frames in both scans, before any stage ran on it:
-    # seed 0's four rooms leave 22 such boxes in scan 1 (README, "The demo").
-    "synth": {"seed": 23, "captures": ["grid"]},
-    # The ground-truth-pose association beside the estimated one is `ssod compare`'s job.
-    "perception": {
-        "association": {"evaluate_gt_poses": False},
-        "embedding": {"steps": 400, "lr_decay_every": 200},
-    },
+# What ``ssod bench`` changes from the defaults, so three houses fit in 45 minutes on two cores:
+# the demo's training and few-shot budget, association scored with both pose sources.
+BENCH_PRESET: dict = {
+    "perception": {"embedding": {"steps": 400, "lr_decay_every": 200}},
     "fewshot": {"draws": 2, "supervised_shots": [1], "supervised_steps": 100},
 }
+
+
+# What ``ssod demo`` changes from the defaults so the whole pipeline fits in ten minutes on two
+# cores (the README's figure); a --config file goes over it.
+DEMO_PRESET: dict = _merged(
+    BENCH_PRESET,
+    {
+        # Each scan's grid capture: the robot looks around at every place; the tour sees a few
+        # rooms only. House 23 (two rooms, 32 instances) was picked among seeds 1-40 by how
+        # many object views over the paper's size filter its grid scans hold (a projection
+        # count, then the rendered annotations), with 300 frames in both scans, before any
+        # stage ran on it: seed 0's four rooms leave 22 such boxes in scan 1 (README, "The
+        # demo").
+        "synth": {"seed": 23, "captures": ["grid"]},
+        # The ground-truth-pose association beside the estimated one is `ssod compare`'s job.
+        "perception": {"association": {"evaluate_gt_poses": False}},
+    },
+)
 
 
 def validated(data: dict, source: str | Path = "<config>") -> SsodConfig:

@@ -1,28 +1,130 @@
-"""``bench/RESULTS.md``: the results file's figures as tables by stage, targets judged."""
+"""``ssod bench``: a house through the pipeline and the figures it adds, RESULTS.md's tables."""
 
 from __future__ import annotations
 
-from tools.bench import results_markdown
+import dataclasses
+import json
+
+import pytest
+
+from tools import bench
+from tools.bench import paper_sweep, results_markdown
 
 
 def test_results_markdown_lays_out_each_stage_with_its_targets():
     results = {
+        "form": "full",
         "machine": {"python": "3.11"},
         "worlds": [
-            {"seed": 9001, "map_ate_pct_path": 0.5, "discovery_precision.grid": 0.97,
-             "ssod_dist_map50_k1.grid": 0.2, "discovery_sweep.grid": [[0.3, 1.0, 0.5]]},
-            {"seed": 9002, "map_ate_pct_path": 1.5, "discovery_precision.grid": 0.99,
-             "ssod_dist_map50_k1.grid": None},
-            {"seed": "all", "meanshift_20k_seconds": 30.0},
+            {"seed": 9001, "map_ate_pct_path": 0.5, "discovery_precision": 0.97,
+             "ssod_dist_map50_k1": 0.2, "discovery_sweep": [[0.3, 1.0, 0.5]],
+             "world_reused": True},
+            {"seed": 9002, "map_ate_pct_path": 1.5, "discovery_precision": 0.99,
+             "ssod_dist_map50_k1": None, "world_reused": False},
+            {"seed": "all", "meanshift_20k_seconds": 30.0, "suite_minutes": 44.0},
         ],
     }  # fmt: skip
     text = results_markdown(results)
-    assert "not the paper's numbers" in text
-    assert "| figure | world 9001 | world 9002 | all worlds | target | met |" in text
-    assert "| `map_ate_pct_path` | 0.500 | 1.500 | - | <= 1.0 | **no** |" in text
-    assert "| `discovery_precision.grid` | 0.970 | 0.990 | - | >= 0.95 | yes |" in text
-    assert "| `ssod_dist_map50_k1.grid` | 0.200 | - | - | >= 0.25 | **no** |" in text
-    assert "| `meanshift_20k_seconds` | - | - | 30.000 | <= 60.0 | yes |" in text
+    assert "not the paper's numbers" in text and "Form: full" in text
+    assert "| figure | house 9001 | house 9002 | mean | target | met |" in text
+    assert "| `map_ate_pct_path` | 0.500 | 1.500 | 1.000 | <= 1 | **no** |" in text
+    assert "| `discovery_precision` | 0.970 | 0.990 | 0.980 | >= 0.95 | yes |" in text
+    assert "| `ssod_dist_map50_k1` | 0.200 | - | 0.200 | >= 0.25 | **no** |" in text
+    assert "| `world_reused` | True | False | - |  |  |" in text  # flags are not averaged
+    assert "| `meanshift_20k_seconds` | 30.000 | <= 60 | yes |" in text
+    assert "| `suite_minutes` | 44.000 | <= 45 | yes |" in text
     assert "discovery_sweep" not in text  # curves stay in results.json
-    order = [text.index(h) for h in ("## Mapping", "## Discovery", "## Few-shot", "## Rendering")]
+    order = [text.index(h) for h in ("## Mapping", "## Discovery", "## Few-shot", "## The suite")]
     assert order == sorted(order)
+
+
+def test_the_sweep_from_the_lowest_threshold_equals_the_rule_run_at_each(scans):
+    # The paper's matching is greedy, highest IoU first: its pairs above a threshold are the
+    # lowest threshold's pairs above it, so one association gives the whole sweep.
+    from perception.association import AssociationRule
+    from perception.table import PROPOSALS, ProposalTable
+    from tools import perception_stage as stage
+    from tools.config import SsodConfig
+    from tools.runs import run_sequence
+
+    config = SsodConfig()
+    seq = run_sequence(scans / "g1", config)
+    table = ProposalTable.read(scans / "g1" / PROPOSALS, len(seq))
+    views = stage.depth_views(seq, [seq.pose(i) for i in range(len(seq))], 160)
+    paper = AssociationRule.paper()
+    lowest = stage.associate_views(views, table, config.perception, paper)
+    sweep = paper_sweep(lowest, table, (0.1, 0.3, 0.5))
+    assert len(lowest.pairs) > 0 and sweep[0][2] > 0
+    for threshold, precision, recall in sweep:
+        rule = dataclasses.replace(paper, min_iou=threshold)
+        direct = stage.associate_views(views, table, config.perception, rule).scores
+        assert (precision, recall) == (direct["precision"], direct["recall"]), threshold
+
+
+QUICK_HOUSE = {
+    "synth": {"rooms_min": 1, "rooms_max": 1, "instances": 8,
+              "camera": {"width": 320, "height": 240, "fx": 262.5, "fy": 262.5},
+              "grid": {"frames": 24, "headings": 12, "spacing_min_m": 0.3,
+                       "spacing_max_m": 0.5}},
+    "perception": {"embedding": {"steps": 6, "checkpoint_every": 3, "min_crops": 8,
+                                 "frames_per_step": 4, "crop_px": 32, "width": 8}},
+    "discovery": {"min_members": 2, "sweep": [0.02], "tsne_points": 0, "bandwidth": 0.02},
+    "fewshot": {"shots": [1], "draws": 1, "untrained_shots": [1], "supervised_shots": [1],
+                "supervised_steps": 3, "supervised_batch": 8},
+    "objects": {"min_points": 4, "max_extent_m": 10.0},
+}  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def quick_bench(tmp_path_factory):
+    from tools.config import validated
+
+    out = tmp_path_factory.mktemp("bench") / "results.json"
+    config = validated(
+        QUICK_HOUSE | {"bench": {"seeds": [3, 4], "quick_frames": 24, "out": str(out)}}
+    )
+    with pytest.MonkeyPatch.context() as mp:
+        original = bench.meanshift_seconds
+        mp.setattr(bench, "meanshift_seconds", lambda: original(count=400))
+        results = bench.run_bench(config, quick=True)
+    return out, results
+
+
+def test_the_quick_form_runs_the_first_house_through_the_pipeline(quick_bench):
+    from tools.runs import read_metrics
+
+    out, results = quick_bench
+    assert json.loads(out.read_text()) == json.loads(json.dumps(results))
+    (house, suite) = results["worlds"]
+    assert house["seed"] == 3 and house["frames"] == 24 and suite["seed"] == "all"
+    assert "suite_minutes_quick" in suite and "suite_minutes" not in suite
+    assert "map_ate_pct_path" not in house  # tours are the full form's
+    run = out.parent / "houses" / "3" / "run"
+    train, test = read_metrics(run), read_metrics(run / "test")
+    assert (
+        house["association_gt_precision"]
+        == train["association"]["per_pose_source"]["gt"]["precision"]
+    )
+    assert house["ssod_dist_map50_k1"] == test["ssod_dist"]["map50"]["k1"]
+    assert house["discovery_recall"] == train["discovery"]["recall"]
+    assert set(bench.RUN_FIGURES) <= set(house)
+    assert [t for t, _, _ in house["association_paper_sweep"]] == list(bench.PAPER_SWEEP)
+    assert house["objects_count_gt"] >= 0 and house["stage_seconds_fewshot"] > 0
+    assert (out.parent / "houses" / "3" / "run_gtposes" / "objects.json").is_file()
+    summary = results["summary"]
+    assert "map_ate_pct_path" not in summary and summary["suite_minutes_quick"]["met"] is True
+    text = (out.parent / "RESULTS.md").read_text()
+    assert "| figure | house 3 | target | met |" in text and "Form: quick" in text
+
+
+def test_a_world_is_reused_while_its_config_is_unchanged(quick_bench):
+    from tools.config import validated
+
+    out, results = quick_bench
+    assert results["worlds"][0]["world_reused"] is False
+    config = validated(QUICK_HOUSE)
+    folder = out.parent / "houses" / "3" / "world"
+    stamp = (folder / "world.json").stat().st_mtime_ns
+    row, _ = bench.house_world(folder, bench.house_synth(config, 3, 24, ["grid"]), None)
+    assert row["world_reused"] and "world_seconds" not in row
+    assert (folder / "world.json").stat().st_mtime_ns == stamp
