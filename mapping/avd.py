@@ -151,10 +151,12 @@ def _depth_path(folder: Path, image: Path) -> Path:
 
 
 def _scale(path: Path, raw) -> float:
+    if np.size(raw) != 1:
+        raise InputError(path, f"scale has {np.size(raw)} values, not one number")
     try:
         scale = float(np.asarray(raw, dtype=np.float64).reshape(()))
     except (TypeError, ValueError):
-        raise InputError(path, f"scale is {raw!r}, not a number") from None
+        raise InputError(path, f"scale is {type(raw).__name__} {raw!r}, not a number") from None
     if not np.isfinite(scale) or scale <= 0:
         raise InputError(path, f"scale is {scale}, not a positive number")
     return scale

@@ -10,7 +10,8 @@ class InputError(Exception):
 
     def __init__(self, path: str | Path, problem: str, line: int | None = None) -> None:
         self.path = Path(path)
-        self.problem = problem
+        # One line whatever the message quotes (a library's multi-line error, an array's repr).
+        self.problem = " ".join(str(problem).split())
         self.line = line
         super().__init__(str(self))
 

@@ -73,6 +73,7 @@ def read_tum(
     settings = _intrinsics_settings(folder, intrinsics_path)
     camera = _camera(folder, settings, intrinsics_override, rgb[pairs[0][0]][1])
     factor = _depth_factor(folder, depth_factor, settings)
+    _check_depth_unit(depth[pairs[len(pairs) // 2][1]][1], factor)
     times = np.array([rgb[i][0] for i, _ in pairs])
     poses = _poses(folder / "groundtruth.txt", times)
     instances = read_instance_map(folder)
@@ -222,7 +223,19 @@ def read_intrinsics_file(path: str | Path) -> dict[str, Any]:
         out[key] = _setting(key, value, lambda problem: InputError(path, problem))
     if "model" in out or "distortion" in out:
         out["model"], out["distortion"] = _model_and_distortion(path, out)
+    if "width" in out and "height" in out:
+        problem = _principal_point_problem(out)
+        if problem:
+            raise InputError(path, problem)
     return out
+
+
+def _principal_point_problem(values: Mapping[str, Any]) -> str | None:
+    """Why the principal point cannot belong to a ``width`` x ``height`` image, or None."""
+    cx, cy, w, h = (values[k] for k in ("cx", "cy", "width", "height"))
+    if 0 <= cx <= w and 0 <= cy <= h:
+        return None
+    return f"principal point ({cx:g}, {cy:g}) lies outside the {w}x{h} image: wrong intrinsics?"
 
 
 def _checked_folder(folder: str | Path) -> Path:
@@ -290,7 +303,8 @@ def _load_mapping(path: Path) -> dict[str, Any]:
     except yaml.YAMLError as e:
         mark = getattr(e, "problem_mark", None)
         line = mark.line + 1 if mark is not None else None
-        raise InputError(path, f"invalid YAML: {getattr(e, 'problem', e)}", line=line) from None
+        problem = getattr(e, "problem", None) or next(iter(str(e).splitlines()), "")
+        raise InputError(path, f"invalid YAML: {problem}", line=line) from None
     if not isinstance(data, dict):
         raise InputError(path, "expected a mapping with fx, fy, cx, cy (and optional others)")
     return data
@@ -339,6 +353,10 @@ def _camera(
         h, w = imageio.read_rgb(first_rgb).shape[:2]
         values.setdefault("width", w)
         values.setdefault("height", h)
+    given = {k for k, v in {**settings, **(override or {})}.items() if v is not None}
+    problem = _principal_point_problem(values) if given & {"cx", "cy"} else None
+    if problem:  # the defaults are TUM's Freiburg camera: only what the user gave is judged
+        raise InputError(folder, f"intrinsics (file or flags): {problem}")
     intrinsics = Intrinsics(
         values["width"], values["height"], values["fx"], values["fy"], values["cx"], values["cy"]
     )
@@ -362,6 +380,35 @@ def _model_and_distortion(path: Path, values: Mapping[str, Any]) -> tuple[str, t
     if model == "FULL_OPENCV":
         distortion = distortion + (0.0,) * (8 - len(distortion))
     return model, distortion
+
+
+# Depth units a TUM-style folder may hold (units per metre), and what they are called.
+DEPTH_UNITS = {5000.0: "1/5000 m, TUM's", 1000.0: "millimetres", 1.0: "metres"}
+PLAUSIBLE_MEDIAN_M = (0.1, 20.0)  # an indoor RGB-D camera's median depth lies well inside
+
+
+def _check_depth_unit(path: Path, factor: float) -> None:
+    """Refuses a depth factor that puts the median depth of the frame at ``path`` where no
+    RGB-D camera sees, naming the unit that would fit."""
+    raw = imageio.read_depth_u16(path)
+    valid = raw[raw > 0]
+    if not valid.size:
+        return
+    median = float(np.median(valid))
+    low, high = PLAUSIBLE_MEDIAN_M
+    if low <= median / factor <= high:
+        return
+    # The unit that puts the median nearest a room's typical 2 m, if any puts it in a room.
+    fits = sorted((abs(np.log(median / f / 2.0)), f) for f in DEPTH_UNITS
+                  if 0.3 <= median / f <= 10.0)  # fmt: skip
+    hint = (
+        f"; it looks like {DEPTH_UNITS[fits[0][1]]} (depth_factor {fits[0][1]:g})" if fits else ""
+    )
+    raise InputError(
+        path,
+        f"median depth {median:g} units is {median / factor:.3g} m at depth_factor {factor:g}"
+        f"{hint}: set depth_factor in intrinsics.yaml or reader.depth_factor in the config",
+    )
 
 
 def _depth_factor(folder: Path, flag: float | None, settings: Mapping[str, Any]) -> float:

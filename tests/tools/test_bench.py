@@ -66,6 +66,7 @@ QUICK_HOUSE = {
               "camera": {"width": 320, "height": 240, "fx": 262.5, "fy": 262.5},
               "grid": {"frames": 24, "headings": 12, "spacing_min_m": 0.3,
                        "spacing_max_m": 0.5}},
+    "mapping": {"poses": "gt"},  # the bench's plumbing is under test, not pose estimation
     "perception": {"embedding": {"steps": 6, "checkpoint_every": 3, "min_crops": 8,
                                  "frames_per_step": 4, "crop_px": 32, "width": 8}},
     "discovery": {"min_members": 2, "sweep": [0.02], "tsne_points": 0, "bandwidth": 0.02},
