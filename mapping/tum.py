@@ -132,6 +132,10 @@ def read_file_list(path: str | Path) -> list[tuple[float, Path, int]]:
         if len(fields) != 2:
             raise InputError(path, f"expected 'timestamp path', got {line!r}", line=n)
         timestamp = _number(path, n, fields[0], "timestamp")
+        if entries and timestamp < entries[-1][0]:
+            before = f"line {entries[-1][2]}'s {entries[-1][0]:.6f}"
+            problem = f"timestamp {fields[0]} is earlier than {before}: lists are in time order"
+            raise InputError(path, problem, line=n)
         file = path.parent / fields[1].strip()
         if not file.is_file():
             raise InputError(path, f"{fields[1].strip()} does not exist", line=n)

@@ -29,17 +29,24 @@ def analytic_pose(t: float) -> np.ndarray:
 
 
 def test_reads_frames_in_rgb_order(tmp_path):
-    seq = read_tum(write_tum(tmp_path, rgb_times=(0.2, 0.0, 0.1)))
+    seq = read_tum(write_tum(tmp_path, rgb_times=(0.0, 0.1, 0.2)))
     assert seq.format == "tum" and len(seq) == 3
     np.testing.assert_array_equal(seq.timestamps, [0.0, 0.1, 0.2])
     assert seq.names == ["0.000000", "0.100000", "0.200000"]
     frame = seq.frame(1)
     assert frame.rgb.shape == (24, 32, 3) and frame.depth_m.dtype == np.float32
-    np.testing.assert_array_equal(frame.rgb, rgb_image(seed=2))  # 0.1 was written third
+    np.testing.assert_array_equal(frame.rgb, rgb_image(seed=1))
     assert frame.depth_m[5, 5] == pytest.approx(1.0)  # 5000 units at the default 5000 per metre
     assert frame.depth_m[0, 0] == 0.0
     assert not seq.has_poses and frame.T_world_cam is None
     assert not seq.has_annotations
+
+
+def test_a_list_out_of_time_order_is_refused(tmp_path):
+    # A log whose clock runs backwards is a broken log: said, not silently sorted.
+    folder = write_tum(tmp_path, rgb_times=(0.2, 0.0, 0.1))
+    with raises_input_error(folder / "rgb.txt", line=4, match="earlier than line 3's 0.200000"):
+        read_tum(folder)
 
 
 def test_video_adjacency(tmp_path):
