@@ -169,7 +169,7 @@ def run_bench(config: SsodConfig, quick: bool = False, progress=None) -> dict:
         row = {"seed": seed, "frames": frames, **house_rows(home, config, seed, frames, tick)}
         if not quick and n == 0:
             row.update(tour_rows(home, config, seed, frames, tick))
-            row.update(speed_rows(home, config, seed, tick))
+            row.update(speed_rows(home, config, seed, frames, tick))
         worlds.append(row)
     with _step(progress, "mean-shift 20k"):
         suite = {"seed": "all", "meanshift_20k_seconds": meanshift_seconds()}
@@ -253,7 +253,8 @@ def house_rows(home: Path, config: SsodConfig, seed: int, frames: int, progress)
     row["pipeline_seconds"] = time.perf_counter() - started
     row.update({f"stage_seconds_{name}": s for name, _, s in result["stages"]})
     row.update(run_figures(run))
-    row.update(association_rows(run, config, progress))
+    row.update(association_rows(run, config, row["association_gt_precision"],
+                                row["association_gt_recall"], progress))  # fmt: skip
     row.update(gt_object_rows(run, config, progress))
     return row
 
@@ -301,9 +302,12 @@ def derived_figures(row: dict) -> dict:
     }
 
 
-def association_rows(run: Path, config: SsodConfig, progress=None) -> dict:
+def association_rows(
+    run: Path, config: SsodConfig, precision: float | None, recall: float | None, progress=None
+) -> dict:
     """The paper's rule with ground-truth poses over ``PAPER_SWEEP``'s IoU thresholds, the
-    precision the improved rule gains over it at equal or better recall, and the improved
+    precision the improved rule gains over it at equal or better recall (the improved rule's
+    ``precision`` and ``recall`` with ground-truth poses, from the run), and the improved
     rule's rate at about 50 proposals a frame.
 
     One association at the lowest threshold gives the whole sweep: the paper's matching takes
@@ -312,7 +316,7 @@ def association_rows(run: Path, config: SsodConfig, progress=None) -> dict:
     from perception.association import AssociationRule
     from perception.table import PROPOSALS, ProposalTable
     from tools import perception_stage as stage
-    from tools.runs import lookup, read_metrics, run_sequence
+    from tools.runs import run_sequence
 
     seq = run_sequence(run, config)
     table = ProposalTable.read(run / PROPOSALS, len(seq))
@@ -322,7 +326,6 @@ def association_rows(run: Path, config: SsodConfig, progress=None) -> dict:
     with _step(progress, "paper's rule"):
         outcome = stage.associate_views(views, table, config.perception, AssociationRule.paper())
         sweep = paper_sweep(outcome, table)
-    gt = lookup(read_metrics(run), "association.per_pose_source.gt") or {}
     paper = sweep[0]
     row = {
         "association_paper_gt_precision": paper[1],
@@ -331,9 +334,9 @@ def association_rows(run: Path, config: SsodConfig, progress=None) -> dict:
     }
     # The paper's best precision at a recall no lower than the improved rule's.
     rivals = [p for _, p, r in sweep if p is not None and r is not None
-              and gt.get("recall") is not None and r >= gt["recall"]]  # fmt: skip
+              and recall is not None and r >= recall]  # fmt: skip
     row["association_precision_gain_vs_paper"] = (
-        gt["precision"] - max(rivals) if rivals and gt.get("precision") is not None else None
+        precision - max(rivals) if rivals and precision is not None else None
     )
     row["association_frame_pairs_per_s_50"] = pairs_per_second_at(views, config)
     return row
@@ -424,9 +427,8 @@ def baseline_rows(seq, config: SsodConfig, path_m: float) -> dict:
     return row
 
 
-def speed_rows(home: Path, config: SsodConfig, seed: int, progress) -> dict:
-    """Rendering on one core and both readers, on the house's tour."""
-    frames = config.bench.frames
+def speed_rows(home: Path, config: SsodConfig, seed: int, frames: int, progress) -> dict:
+    """Rendering on one core and both readers, on the house's tour of ``frames``."""
     cfg = house_synth(config, seed, frames, ["trajectory"], scans=1)
     with _step(progress, "render 1 core"):
         row = {"render_fps_1core": render_fps_one_core(cfg, min(RENDER_FRAMES, frames))}
