@@ -40,6 +40,7 @@ Examples:
   ssod demo                                   # a synthetic house, every stage, report.html
   ssod run worlds/h7/grid_1 --test worlds/h7/grid_2 --out runs/h7   # the whole pipeline
   ssod compare worlds/h7/grid_1 --out runs/cmp   # ground-truth against estimated poses
+  ssod batch homes.yaml --out runs/homes      # many homes as Ray tasks; SUMMARY.md
   ssod import robot.bag --out seq/robot       # a ROS 1/2 bag or MCAP file as a TUM folder
   ssod rerun runs/h7 --out h7.rrd             # a Rerun recording of a run
   ssod synth --out worlds/house7 --seed 7     # a world: two scans, robot tour + grid scan
@@ -590,6 +591,38 @@ def _show_run(result: dict) -> None:
     _show_figures("headline", dict(headline(result["metrics"])))
     test = " and " + escape(str(out / "test")) if "test" in result["metrics"] else ""
     console.print(f"outputs in {escape(str(out))}{test}")
+
+
+@app.command("batch")
+def batch_command(
+    manifest: Annotated[Path, typer.Argument(help="YAML list of homes (README, ssod batch).")],
+    out: Annotated[Path, typer.Option("--out", "-o", help="Folder of the homes' run folders.")],
+    address: Annotated[
+        str | None,
+        typer.Option("--address", help="A Ray cluster to join (default: a local instance)."),
+    ] = None,
+) -> None:
+    """Many homes: each home's `ssod run` as Ray tasks (one after another without Ray);
+    DIR/summary.json and DIR/SUMMARY.md with every home's figures and their mean."""
+    from tools.batch import SUMMARY_MD, ray_available, run_batch
+
+    if address and not ray_available():
+        raise typer.BadParameter("needs Ray: pip install 'ssod[ray]'", param_hint="--address")
+    summary = _run_stage(run_batch, manifest, out, _config(), address=address)
+    table = Table("home", "status", "task minutes", title="homes")
+    for home in summary["homes"]:
+        minutes = sum(t.get("seconds", 0.0) for t in home["tasks"]) / 60
+        table.add_row(escape(home["name"]), home["status"], f"{minutes:.1f}")
+    console.print(table)
+    _show_figures("mean over the homes", summary["mean"])
+    console.print(f"{summary['wall_seconds'] / 60:.1f} min, {summary['executor']}; summary in "
+                  f"{escape(str(out / SUMMARY_MD))} and summary.json")  # fmt: skip
+    failed = [h for h in summary["homes"] if h["status"] == "failed"]
+    for home in failed:
+        errors.print(f"{home['name']}: {home['error']}", markup=False, soft_wrap=True)
+    if failed:
+        bad_input = all(h["error"].startswith("error:") for h in failed)
+        raise typer.Exit(2 if bad_input else 1)
 
 
 @app.command("compare")

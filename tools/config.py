@@ -168,6 +168,32 @@ class BenchConfig(Section):
     out: Path = Field(Path("bench/results.json"), description="Where the results are written.")
 
 
+class BatchConfig(Section):
+    """``ssod batch``: each home's stages as Ray tasks (one after another without Ray)."""
+
+    retries: int = Field(
+        2,
+        ge=0,
+        le=20,
+        description="Times Ray runs a task again whose worker died or that failed on anything"
+        " but bad input; it resumes from the stages the run folder holds finished.",
+    )
+    scan_cpus: float = Field(
+        1.0, gt=0, description="CPUs a scan's task (poses, map, proposals) asks Ray for."
+    )
+    training_cpus: float = Field(
+        0.0,
+        ge=0,
+        description="CPUs the training and finishing tasks ask for (0 = the torch threads they"
+        " compute with: perception.embedding.threads, else this machine's cores).",
+    )
+    training_gpus: float = Field(
+        1.0,
+        ge=0,
+        description="GPUs a home's training task asks for where the cluster has GPUs (0: CPU).",
+    )
+
+
 class OdometryConfig(Section):
     """Frame-to-frame odometry (Open3D RGB-D odometry, KISS-ICP as the fallback)."""
 
@@ -375,7 +401,12 @@ class EmbeddingConfig(Section):
     checkpoint_every: int = Field(250, ge=1, description="Steps between checkpoints.")
     seed: int = Field(0, ge=0, description="Seed of sampling, augmentation and initialisation.")
     device: str = Field("auto", description="auto (CUDA when present), cpu or cuda[:N].")
-    threads: int = Field(0, ge=0, description="CPU threads for torch (0 = torch's default).")
+    threads: int = Field(
+        0,
+        ge=0,
+        description="CPU threads for torch (0 = every core ssod may use): the trained weights"
+        " depend on it, so runs on machines of other core counts match only where it is set.",
+    )
 
 
 class PerceptionConfig(Section):
@@ -564,6 +595,7 @@ class SsodConfig(Section):
     objects: ObjectMapConfig = Field(default_factory=ObjectMapConfig)
     synth: SynthConfig = Field(default_factory=SynthConfig)
     bench: BenchConfig = Field(default_factory=BenchConfig)
+    batch: BatchConfig = Field(default_factory=BatchConfig)
 
 
 def load_config(path: Path | None = None, base: dict | None = None) -> SsodConfig:
@@ -589,15 +621,15 @@ def load_config(path: Path | None = None, base: dict | None = None) -> SsodConfi
         raise InputError(path, "config must be a mapping of sections")
     # A section whose lines are all commented out reads as null: it means "the defaults".
     data = {k: {} if v is None else v for k, v in data.items()}
-    return validated(_merged(base or {}, data), path)
+    return validated(merged(base or {}, data), path)
 
 
-def _merged(base: dict, over: dict) -> dict:
+def merged(base: dict, over: dict) -> dict:
     """``over`` on top of ``base``, nested mappings merged key by key."""
     out = dict(base)
     for key, value in over.items():
         if isinstance(value, dict) and isinstance(out.get(key), dict):
-            out[key] = _merged(out[key], value)
+            out[key] = merged(out[key], value)
         else:
             out[key] = value
     return out
@@ -613,7 +645,7 @@ BENCH_PRESET: dict = {
 
 # What ``ssod demo`` changes from the defaults so the whole pipeline fits in ten minutes on two
 # cores (the README's figure); a --config file goes over it.
-DEMO_PRESET: dict = _merged(
+DEMO_PRESET: dict = merged(
     BENCH_PRESET,
     {
         # Each scan's grid capture: the robot looks around at every place; the tour sees a few

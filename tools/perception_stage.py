@@ -58,6 +58,7 @@ from perception.table import (
     write_frame_pairs,
     write_pairs,
 )
+from perception.threads import use_torch_threads
 from perception.training import Inputs, Trainer, TrainingSettings, embed_all
 from tools.config import EmbeddingConfig, PerceptionConfig, SsodConfig
 from tools.figures import png_bytes, pyplot
@@ -391,8 +392,7 @@ def train(
     seq = run_sequence(run, config)
     write_config(run, config)
     cfg = config.perception.embedding
-    if cfg.threads:
-        torch.set_num_threads(cfg.threads)
+    use_torch_threads(cfg.threads)
     table = ProposalTable.read(run / PROPOSALS, len(seq))
     associated = read_pairs(run / PAIRS, len(table))
     pairs = training_pairs(seq, table, associated, cfg)
@@ -498,12 +498,27 @@ def _frames_ids(table: ProposalTable, pairs) -> list[np.ndarray]:
 
 
 def save_torch(obj, path: Path) -> None:
-    """``torch.save`` that never leaves a half-written file."""
+    """``torch.save`` that never leaves a half-written file, and writes the same bytes for
+    the same contents."""
     import torch
 
     buffer = io.BytesIO()
-    torch.save(obj, buffer)
+    torch.save(_own_strings(obj), buffer)
     imageio.atomic_write_bytes(path, buffer.getvalue())
+
+
+def _own_strings(value):
+    """``value`` with each string of its plain dicts and lists a copy of its own. Pickle writes
+    a string met twice as the same object once and a reference after: a config that shares one
+    "auto" among fields (built from defaults) would give other bytes than an equal one read
+    from JSON."""
+    if type(value) is dict:
+        return {_own_strings(k): _own_strings(v) for k, v in value.items()}
+    if type(value) in (list, tuple):
+        return type(value)(_own_strings(v) for v in value)
+    if type(value) is str:
+        return value.encode().decode()
+    return value
 
 
 def plot_curve(losses: list[float], path: Path) -> None:

@@ -17,7 +17,8 @@ import hashlib
 import json
 import os
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Collection, Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -28,6 +29,7 @@ from tools.runs import lookup
 
 Progress = Callable[..., None]
 STAGES_JSON = "stages.json"
+STAGES_LOCK = ".stages.lock"
 TEST = "test"
 
 
@@ -184,13 +186,21 @@ def run(
     test_seq: Path | None = None,
     from_stage: str | None = None,
     progress: Progress | None = None,
+    only: Collection[str] | None = None,
+    beside: bool = True,
 ) -> dict:
     """Every stage on ``train_seq`` (and ``test_seq``) into ``out``: {"stages": [(name, "ran" |
-    "up to date", seconds)], "metrics": {"train": ..., "test": ...}, "out": out}."""
+    "up to date", seconds)], "metrics": {"train": ..., "test": ...}, "out": out}.
+
+    ``only`` names the stages this call may run (``ssod batch`` runs a run's stages as several
+    tasks, some at once); the others are neither run nor listed. ``beside`` lets the test
+    scan's stages run in a forked process beside the training scan's."""
+    from perception.threads import use_torch_threads
     from tools.runs import read_metrics, start_run
     from tools.seqinfo import open_configured
 
     out = Path(out)
+    use_torch_threads(config.perception.embedding.threads)
     paths = {"": Path(train_seq)} | ({TEST: Path(test_seq)} if test_seq else {})
     # Opened once, here: a bad sequence fails before any file is written.
     sequences = {folder: open_configured(path, config.reader) for folder, path in paths.items()}
@@ -199,6 +209,8 @@ def run(
         start_run(out / folder, path)
     stages = stages_for(test_seq is not None, annotated)
     names = [s.name for s in stages]
+    if only is not None and not set(only) <= set(names):
+        raise InputError(out, f"no stage {sorted(set(only) - set(names))[0]!r} in this run")
     if from_stage is not None and from_stage not in names:
         raise InputError(out, f"no stage {from_stage!r} in this run: one of {', '.join(names)}")
     redo = set(names[names.index(from_stage) :]) if from_stage else set()
@@ -207,33 +219,34 @@ def run(
     dumped = config.model_dump(mode="json")
     for stage in stages:
         keys[stage.name] = stage_key(stage, dumped, paths, keys)
-    to_run = {s.name for s in stages if s.name in redo or not _fresh(s, out, record, keys)}
-    done, beside, processes = [], {}, []
+    mine = [s for s in stages if only is None or s.name in only]
+    to_run = {s.name for s in mine if s.name in redo or not _fresh(s, out, record, keys)}
+    done, beside_of, processes = [], {}, []
     try:
-        for stage in stages:
+        for stage in mine:
             if stage.name not in to_run:
                 entry = record["stages"].get(stage.name, {})
                 done.append((stage.name, "up to date", entry.get("seconds", 0.0)))
                 continue
             started = time.perf_counter()
-            if stage.name in beside:
-                started -= beside.pop(stage.name).wait(stage.name)  # its own time, not the wait
+            if stage.name in beside_of:
+                started -= beside_of.pop(stage.name).wait(stage.name)  # its own time, not wait
             else:
-                resume = _mark_started(stage, out, record, keys)
+                resume = _mark_started(stage, out, keys)
                 chain = [
-                    s for s in stages if s.name in BESIDE.get(stage.name, ()) and s.name in to_run
+                    s for s in mine if s.name in BESIDE.get(stage.name, ()) and s.name in to_run
                 ]
-                if chain and (os.cpu_count() or 1) > 1:
-                    resumes = [_mark_started(s, out, record, keys) for s in chain]
+                if chain and beside and (os.cpu_count() or 1) > 1:
+                    resumes = [_mark_started(s, out, keys) for s in chain]
                     processes.append(Beside(chain, out, sequences, config, resumes))
-                    beside.update({s.name: processes[-1] for s in chain})
+                    beside_of.update({s.name: processes[-1] for s in chain})
                 if progress:
                     progress(stage.name, 0, 1)
                 stage.run(out, sequences, config, resume, progress)
             seconds = time.perf_counter() - started
-            record["stages"][stage.name] = {"key": keys[stage.name], "seconds": seconds}
-            record["started"].pop(stage.name, None)
-            _write_stages(out, record)
+            with _locked_record(out) as now:
+                now["stages"][stage.name] = {"key": keys[stage.name], "seconds": seconds}
+                now["started"].pop(stage.name, None)
             done.append((stage.name, "ran", seconds))
     finally:
         for process in processes:
@@ -250,13 +263,26 @@ def _fresh(stage: Stage, out: Path, record: dict, keys: dict[str, str]) -> bool:
     return entry.get("key") == keys[stage.name] and all((out / p).exists() for p in stage.outputs)
 
 
-def _mark_started(stage: Stage, out: Path, record: dict, keys: dict[str, str]) -> bool:
+def _mark_started(stage: Stage, out: Path, keys: dict[str, str]) -> bool:
     """Records the stage as started; returns whether a try with the same key was cut off."""
-    resume = record["started"].get(stage.name) == keys[stage.name]
-    record["started"][stage.name] = keys[stage.name]
-    record["stages"].pop(stage.name, None)
-    _write_stages(out, record)
+    with _locked_record(out) as record:
+        resume = record["started"].get(stage.name) == keys[stage.name]
+        record["started"][stage.name] = keys[stage.name]
+        record["stages"].pop(stage.name, None)
     return resume
+
+
+@contextmanager
+def _locked_record(out: Path) -> Iterator[dict]:
+    """``stages.json`` as it stands on disk, written back on leaving, under an exclusive lock:
+    tasks of one run that finish at once (``ssod batch``) keep each other's entries."""
+    import fcntl
+
+    with open(out / STAGES_LOCK, "a") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        record = _read_stages(out)
+        yield record
+        _write_stages(out, record)
 
 
 # Stages of the test scan that run, in order, in a second process beside a training-scan

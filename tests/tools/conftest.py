@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import shutil
 from pathlib import Path
 
 import pytest
@@ -67,3 +68,31 @@ def scans(perception_world, tmp_path_factory, quick_config):
                 cli.main([str(a) for a in args])
             assert exited.value.code == 0, args
     return runs
+
+
+QUICK = (
+    "perception:\n"
+    "  embedding: {steps: 6, checkpoint_every: 3, min_crops: 8, frames_per_step: 4,"
+    " crop_px: 32, width: 8}\n"
+    "discovery: {min_members: 2, sweep: [0.02], tsne_points: 0, bandwidth: 0.02}\n"
+    "fewshot: {shots: [1], draws: 1, untrained_shots: [1], supervised_steps: 3,"
+    " supervised_batch: 8}\n"
+    "objects: {min_points: 4, max_extent_m: 10.0}\n"
+)
+
+
+@pytest.fixture(scope="session")
+def first_run(perception_world, tmp_path_factory):
+    """``ssod run`` on both scans of the perception world with ``QUICK``: (root, config file,
+    run folder, its arguments); ``root/reference`` is the run as it first came out."""
+    root = tmp_path_factory.mktemp("pipeline")
+    cfg = root / "quick.yaml"
+    cfg.write_text(QUICK)
+    run = root / "run"
+    args = ["-c", cfg, "run", perception_world / "grid_1", "--test", perception_world / "grid_2",
+            "--out", run, "--poses", "gt"]  # fmt: skip
+    with pytest.raises(SystemExit) as exited:
+        cli.main([str(a) for a in args])
+    assert exited.value.code == 0
+    shutil.copytree(run, root / "reference")  # as it first came out: later tests rerun parts
+    return root, cfg, run, args

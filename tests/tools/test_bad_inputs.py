@@ -78,6 +78,15 @@ def _config(text: str, *args: str) -> Callable[[Path], list]:
     return build
 
 
+def _manifest(text: str) -> Callable[[Path], list]:
+    def build(tmp: Path) -> list:
+        write_tum(tmp / "in" / "scan")
+        (tmp / "in" / "homes.yaml").write_text(text)
+        return ["batch", tmp / "in" / "homes.yaml", "--out", tmp / "out"]
+
+    return build
+
+
 def _run_of(tmp: Path) -> list:
     from tools.runs import start_run
 
@@ -182,6 +191,15 @@ CATALOGUE = [
     Row("config: not valid YAML", _config("mapping: [\n"), "my.yaml", "not valid YAML"),
     Row("config: a list where a section should be", _config("- 1\n- 2\n"), "my.yaml",
         "mapping of sections"),
+    Row("batch manifest: an unknown key",
+        _manifest("homes:\n  - {name: a, train: scan, scan2: scan}\n"), "homes.yaml",
+        "homes.0.scan2: Extra inputs are not permitted"),
+    Row("batch manifest: a home name given twice",
+        _manifest("homes:\n  - {name: a, train: scan}\n  - {name: a, train: scan}\n"),
+        "homes.yaml", "home name 'a' is given twice"),
+    Row("batch manifest: a home's scan that does not exist",
+        _manifest("homes:\n  - {name: a, train: scan, test: none}\n"), "none",
+        "does not exist"),
 ]  # fmt: skip
 
 

@@ -230,7 +230,7 @@ def demo_yaml(tmp_path) -> Path:
     """The perception tests' two-scan world and the quick pipeline settings, over the demo
     preset."""
     from tests.conftest import perception_synth_config
-    from tests.tools.test_pipeline import QUICK
+    from tests.tools.conftest import QUICK
 
     synth = perception_synth_config().model_dump(mode="json")
     path = tmp_path / "demo.yaml"

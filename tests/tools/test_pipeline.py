@@ -4,9 +4,6 @@ from __future__ import annotations
 
 import json
 import re
-import shutil
-import signal
-import subprocess
 import sys
 import time
 from pathlib import Path
@@ -14,36 +11,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from tests.tools.conftest import QUICK
 from tools.pipeline import STAGES_JSON, stage_names
 from tools.report import report_metrics
 from tools.runs import TIMINGS, lookup
-
-QUICK = (
-    "perception:\n"
-    "  embedding: {steps: 6, checkpoint_every: 3, min_crops: 8, frames_per_step: 4,"
-    " crop_px: 32, width: 8}\n"
-    "discovery: {min_members: 2, sweep: [0.02], tsne_points: 0, bandwidth: 0.02}\n"
-    "fewshot: {shots: [1], draws: 1, untrained_shots: [1], supervised_steps: 3,"
-    " supervised_batch: 8}\n"
-    "objects: {min_points: 4, max_extent_m: 10.0}\n"
-)
-
-
-@pytest.fixture(scope="module")
-def first_run(perception_world, tmp_path_factory):
-    from tools import cli
-
-    root = tmp_path_factory.mktemp("pipeline")
-    cfg = root / "quick.yaml"
-    cfg.write_text(QUICK)
-    run = root / "run"
-    args = ["-c", cfg, "run", perception_world / "grid_1", "--test", perception_world / "grid_2",
-            "--out", run, "--poses", "gt"]  # fmt: skip
-    with pytest.raises(SystemExit) as exited:
-        cli.main([str(a) for a in args])
-    assert exited.value.code == 0
-    shutil.copytree(run, root / "reference")  # as it first came out: later tests rerun parts
-    return root, cfg, run, args
 
 
 def _statuses(stdout: str) -> dict[str, str]:
@@ -205,24 +176,64 @@ def _stages(run: Path, part: str) -> set[str]:
         return set()
 
 
-def _kill_inside(command: list[str], run: Path, stage: str, delay_s: float) -> bool:
-    """Start ``command``, SIGKILL it ``delay_s`` after ``stage`` starts; False if it ended
+# Each killed run is a process forked from one that has imported ssod once (multiprocessing's
+# fork server), so a kill costs the stage it cuts off, not a fresh interpreter's imports.
+PRELOAD = [
+    "tools.cli",
+    "tools.pipeline",
+    "tools.mapping_stage",
+    "tools.perception_stage",
+    "tools.discovery_stage",
+    "tools.fewshot_stage",
+    "tools.objects_stage",
+    "tools.report",
+]
+
+
+@pytest.fixture(scope="module")
+def forked_ssod():
+    """``start(argv)`` -> a started process running ``ssod ARGV`` (its output discarded)."""
+    import multiprocessing
+
+    context = multiprocessing.get_context("forkserver")
+    context.set_forkserver_preload(PRELOAD)
+
+    def start(argv: list[str]):
+        process = context.Process(target=_quiet_ssod, args=(argv,))
+        process.start()
+        return process
+
+    return start
+
+
+def _quiet_ssod(argv: list[str]) -> None:
+    import os
+
+    from tools import cli
+
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    os.dup2(devnull, 1), os.dup2(devnull, 2)
+    cli.main(argv)
+
+
+def _kill_inside(start, argv: list[str], run: Path, stage: str, delay_s: float) -> bool:
+    """Start ``ssod ARGV``, SIGKILL it ``delay_s`` after ``stage`` starts; False if it ended
     first, or if the stage stood as started before (a stale entry: no telling when it began)."""
     stale = stage in _stages(run, "started")
-    process = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    process = start(argv)
     try:
-        while process.poll() is None and stage not in _stages(run, "started"):
+        while process.is_alive() and stage not in _stages(run, "started"):
             time.sleep(0.01)
         time.sleep(delay_s)
-        if process.poll() is not None:
+        if not process.is_alive():
             return False
-        process.send_signal(signal.SIGKILL)
-        process.wait()
+        process.kill()  # SIGKILL: no handler, no cleanup; its stage beside dies with it
+        process.join()
         return not stale
     finally:
-        if process.poll() is None:
+        if process.is_alive():
             process.kill()
-            process.wait()
+            process.join()
 
 
 def _differing(run: Path, root: Path) -> list[str]:
@@ -232,30 +243,26 @@ def _differing(run: Path, root: Path) -> list[str]:
     return [name for name in want if got[name] != want[name]]
 
 
-def test_a_second_run_with_the_same_seed_gives_the_same_results(first_run):
-    root, _, _, args = first_run
-    again = root / "again"
-    subprocess.run(_command(args, again), check=True, capture_output=True)
-    assert _differing(again, root) == []
-
-
-def test_a_run_killed_inside_stages_and_rerun_ends_as_an_uninterrupted_one(first_run):
+def test_a_run_killed_inside_every_stage_and_rerun_ends_as_an_uninterrupted_one(
+    first_run, forked_ssod
+):
     root, _, _, args = first_run
     run = root / "killed"
-    command = _command(args, run)
+    argv = _command(args, run)[1:]
     rng = np.random.default_rng(7)
     killed = []
-    # Every other stage keeps the suite short; both scans' branches and the stages run beside
-    # others (map with map_test in a child process, export with export_test) are among them.
-    targets = stage_names()[::2]
-    assert {"map", "export_test"} <= set(targets)
+    # Stages run beside others (map_test and propose_test in map's child process, export_test
+    # beside export) die with the process that started them.
+    targets = stage_names()
     for stage in targets:
         if stage in _stages(run, "stages"):
             continue  # the kill meant for an earlier stage came after this one had finished
-        if _kill_inside(command, run, stage, float(rng.uniform(0.0, 0.3))):
+        if _kill_inside(forked_ssod, argv, run, stage, float(rng.uniform(0.0, 0.3))):
             killed.append(stage)
             for path in run.rglob("*.json"):
                 json.loads(path.read_text())  # written whole or not at all, never truncated
-    subprocess.run(command, check=True, capture_output=True)
+    finished = forked_ssod(argv)
+    finished.join()
+    assert finished.exitcode == 0
     assert len(killed) >= len(targets) // 2, killed
     assert _differing(run, root) == []

@@ -1,0 +1,30 @@
+"""How many threads torch computes with.
+
+A training run's weights depend on torch's thread count (its reductions split the work by
+thread), and torch's own default reads ``OMP_NUM_THREADS``, which Ray sets to a task's CPUs: the
+same config would give other bytes under ``ssod batch`` than under ``ssod run``. The count is
+therefore set from the config alone, and from the cores this process may use where the config
+leaves it to ssod.
+"""
+
+from __future__ import annotations
+
+import os
+
+
+def available_cores() -> int:
+    """The cores this process may run on (its CPU affinity, not the machine's count)."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # not Linux
+        return os.cpu_count() or 1
+
+
+def use_torch_threads(threads: int) -> int:
+    """Sets torch's intra-op threads to ``threads`` (0: every available core); returns it."""
+    import torch
+
+    count = threads or available_cores()
+    if torch.get_num_threads() != count:
+        torch.set_num_threads(count)
+    return count
