@@ -2,7 +2,14 @@
 
 from __future__ import annotations
 
+import errno
 from pathlib import Path
+
+# A full disk (or quota) is the user's to mend, like bad input: one line and exit code 2.
+NO_SPACE = (errno.ENOSPC, errno.EDQUOT)
+NO_SPACE_PROBLEM = (
+    "no space left on the device: free some and rerun (the stages that finished are kept)"
+)
 
 
 class InputError(Exception):

@@ -28,12 +28,14 @@ from __future__ import annotations
 
 import os
 import secrets
+import shutil
 from pathlib import Path
 
 import numpy as np
 import open3d as o3d
 import open3d.core as o3c
 
+from mapping.errors import NO_SPACE, NO_SPACE_PROBLEM, InputError
 from mapping.frame import Frame
 from mapping.geometry import inverse, rigidity_problem
 
@@ -202,6 +204,10 @@ def _write_ply(path: Path, geometry, writer, non_empty: bool) -> None:
             # Open3D refuses to write zero vertices; an empty map is still a valid result.
             tmp.write_text(_EMPTY_PLY)
         os.replace(tmp, path)
+    except OSError as err:
+        if err.errno in NO_SPACE or shutil.disk_usage(path.parent).free < 1 << 20:
+            raise InputError(path, NO_SPACE_PROBLEM) from None
+        raise
     finally:
         tmp.unlink(missing_ok=True)
 

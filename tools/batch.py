@@ -29,7 +29,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 from mapping import imageio
 from mapping.errors import InputError
 from tools.config import SsodConfig, merged, validated
-from tools.pipeline import TEST, headline, stages_for
+from tools.pipeline import STAGES_JSON, TEST, headline, stage_names, stages_for
 
 Progress = Callable[..., None]
 SUMMARY_JSON = "summary.json"
@@ -360,6 +360,7 @@ def _summary(manifest, out, homes, plans, outcomes, executor, clock) -> dict:
             "status": "failed" if error else "done",
             "error": error,
             "tasks": tasks,
+            "stage_seconds": finished_stage_seconds(home.out),
             "headline": dict(headline(metrics)),
         })  # fmt: skip
     return {
@@ -399,7 +400,8 @@ def summary_markdown(summary: dict) -> str:
     lines = [
         "# ssod batch",
         "",
-        f"{len(homes)} homes, {summary['executor']}, {summary['wall_seconds'] / 60:.1f} min"
+        f"{len(homes)} home{'s' * (len(homes) != 1)}, {summary['executor']},"
+        f" {summary['wall_seconds'] / 60:.1f} min"
         f" wall; resources {summary['resources'] or 'this machine'}.",
         "",
         "| figure | " + " | ".join(names) + " | mean |",
@@ -416,8 +418,9 @@ def summary_markdown(summary: dict) -> str:
         lines += ["", "## Failed", ""] + [f"- {h['name']}: {h['error']}" for h in failed]
     lines += ["", "## Seconds per stage", "", "| stage | " + " | ".join(names) + " |",
               "| --- |" + " --- |" * len(names)]  # fmt: skip
-    seconds = [_stage_seconds(h) for h in homes]
-    for stage in dict.fromkeys(s for per in seconds for s in per):
+    seconds = [h["stage_seconds"] for h in homes]
+    order = stage_names()
+    for stage in sorted({s for per in seconds for s in per}, key=order.index):
         lines.append(f"| {stage} | " + " | ".join(_cell(per.get(stage)) for per in seconds) + " |")
     lines += ["", "## Wall seconds per task", "", "| task | " + " | ".join(names) + " |",
               "| --- |" + " --- |" * len(names)]  # fmt: skip
@@ -427,8 +430,14 @@ def summary_markdown(summary: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
-def _stage_seconds(home: dict) -> dict[str, float]:
-    return {name: s for t in home["tasks"] for name, _, s in t.get("stages", [])}
+def finished_stage_seconds(run: Path) -> dict[str, float]:
+    """Each finished stage's seconds as the run folder's stages.json has them (a failed task's
+    stages that finished before the failure included)."""
+    path = Path(run) / STAGES_JSON
+    if not path.is_file():
+        return {}
+    stages = json.loads(path.read_text()).get("stages", {})
+    return {name: entry.get("seconds") for name, entry in stages.items()}
 
 
 def _cell(value) -> str:

@@ -18,7 +18,7 @@ from rich.markup import escape
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
-from mapping.errors import InputError
+from mapping.errors import NO_SPACE, NO_SPACE_PROBLEM, InputError
 from tools.config import (
     BENCH_PRESET,
     DEMO_PRESET,
@@ -804,16 +804,27 @@ def main(argv: list[str] | None = None) -> None:
     except InputError as err:
         errors.print(f"error: {err}", markup=False, highlight=False, soft_wrap=True)
         sys.exit(2)
+    except OSError as err:
+        if err.errno not in NO_SPACE:
+            _internal_error(err, debug)
+        where = err.filename or "a file being written"
+        errors.print(f"error: {where}: {NO_SPACE_PROBLEM}", markup=False,
+                     highlight=False, soft_wrap=True)  # fmt: skip
+        sys.exit(2)
     except Exception as err:  # noqa: BLE001 - the last line of defence
-        if debug:
-            traceback.print_exc()
-        else:
-            errors.print(_internal_error_line(err), markup=False, highlight=False, soft_wrap=True)
-        sys.exit(1)
+        _internal_error(err, debug)
     if code == ABORTED:
         # Typer 0.2x turns Ctrl-C into a silent exit code 130 instead of raising Abort.
         errors.print("aborted")
     sys.exit(code if isinstance(code, int) else 0)
+
+
+def _internal_error(err: Exception, debug: bool) -> None:
+    if debug:
+        traceback.print_exc()
+    else:
+        errors.print(_internal_error_line(err), markup=False, highlight=False, soft_wrap=True)
+    sys.exit(1)
 
 
 def _internal_error_line(err: Exception) -> str:

@@ -200,11 +200,11 @@ def run(
     from tools.seqinfo import open_configured
 
     out = Path(out)
-    use_torch_threads(config.perception.embedding.threads)
     paths = {"": Path(train_seq)} | ({TEST: Path(test_seq)} if test_seq else {})
     # Opened once, here: a bad sequence fails before any file is written.
     sequences = {folder: open_configured(path, config.reader) for folder, path in paths.items()}
     annotated = all(seq.has_annotations for seq in sequences.values())
+    use_torch_threads(config.perception.embedding.threads)
     for folder, path in paths.items():
         start_run(out / folder, path)
     stages = stages_for(test_seq is not None, annotated)

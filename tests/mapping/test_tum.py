@@ -49,6 +49,15 @@ def test_a_list_out_of_time_order_is_refused(tmp_path):
         read_tum(folder)
 
 
+def test_a_repeated_frame_is_dropped_with_a_warning_naming_its_line(tmp_path):
+    from mapping.errors import InputWarning
+
+    folder = write_tum(tmp_path, rgb_times=(0.0, 0.1, 0.1, 0.2))
+    with pytest.warns(InputWarning, match=r"rgb.txt:5: timestamp 0.1 repeats line 4"):
+        seq = read_tum(folder)
+    assert seq.names == ["0.000000", "0.100000", "0.200000"]
+
+
 def test_video_adjacency(tmp_path):
     seq = read_tum(write_tum(tmp_path))
     assert seq.adjacency[0] == (Neighbor(1, "next"),)

@@ -35,6 +35,8 @@ def ssod(capsys):
 def quick_config(tmp_path_factory):
     path = tmp_path_factory.mktemp("cfg") / "quick.yaml"
     path.write_text(
+        "mapping:\n"
+        "  tsdf: {voxel_size_m: 0.04, block_count: 4096}\n"
         "perception:\n"
         "  embedding: {steps: 6, checkpoint_every: 3, min_crops: 8, frames_per_step: 4,"
         " crop_px: 32, width: 8}\n"
@@ -51,10 +53,11 @@ def scans(perception_world, tmp_path_factory, quick_config):
         for scan in ("1", "2"):
             out = runs / f"g{scan}"
             for args in (
-                ("map", perception_world / f"grid_{scan}", "--out", out, "--poses", "gt"),
+                ("-c", quick_config, "map", perception_world / f"grid_{scan}", "--out", out,
+                 "--poses", "gt"),
                 ("propose", out),
                 ("associate", out),
-            ):
+            ):  # fmt: skip
                 with pytest.raises(SystemExit) as exited:
                     cli.main([str(a) for a in args])
                 assert exited.value.code == 0, args
@@ -71,6 +74,8 @@ def scans(perception_world, tmp_path_factory, quick_config):
 
 
 QUICK = (
+    "mapping:\n"
+    "  tsdf: {voxel_size_m: 0.04, block_count: 4096}\n"
     "perception:\n"
     "  embedding: {steps: 6, checkpoint_every: 3, min_crops: 8, frames_per_step: 4,"
     " crop_px: 32, width: 8}\n"
@@ -96,3 +101,21 @@ def first_run(perception_world, tmp_path_factory):
     assert exited.value.code == 0
     shutil.copytree(run, root / "reference")  # as it first came out: later tests rerun parts
     return root, cfg, run, args
+
+
+def run_files(folder: Path, *written_in: Path) -> dict[str, bytes]:
+    """Every file of a run folder by relative path (images, maps and models too), the paths of
+    the folders it was written in replaced, bookkeeping (what the stages took, not what they
+    found) left out."""
+    from tools.pipeline import STAGES_JSON, STAGES_LOCK
+    from tools.runs import TIMINGS
+
+    skip = {STAGES_JSON, STAGES_LOCK, TIMINGS}
+    files = {}
+    for path in sorted(Path(folder).rglob("*")):
+        if path.is_file() and path.name not in skip:
+            data = path.read_bytes()
+            for where in written_in:
+                data = data.replace(str(where).encode(), b"RUN")
+            files[str(path.relative_to(folder))] = data
+    return files

@@ -3,7 +3,10 @@ one line it answers with, exit code 2, the input untouched and nothing half-writ
 
 from __future__ import annotations
 
+import errno
 import hashlib
+import json
+import os
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -27,12 +30,15 @@ from tests.mapping.builders import (
 @dataclass(frozen=True)
 class Row:
     """``build(tmp)`` makes the input under ``tmp/in`` and returns the command's arguments;
-    the error line must name ``names`` (a path under ``tmp/in``) and contain ``says``."""
+    the error line must name ``names`` (a path under ``tmp/under``) and contain ``says``. With
+    ``disk_full_after``, the device is full after that many files were written whole."""
 
     input: str
     build: Callable[[Path], list]
     names: str
     says: str
+    under: str = "in"
+    disk_full_after: int | None = None
 
 
 def _tum(tmp: Path, **kw) -> Path:
@@ -191,6 +197,9 @@ CATALOGUE = [
     Row("config: not valid YAML", _config("mapping: [\n"), "my.yaml", "not valid YAML"),
     Row("config: a list where a section should be", _config("- 1\n- 2\n"), "my.yaml",
         "mapping of sections"),
+    Row("a disk that fills up mid-run (after 2 files)",
+        lambda t: ["map", _tum(t, groundtruth=GT), "--out", t / "out", "--poses", "gt"], "",
+        "no space left on the device", under="out", disk_full_after=2),
     Row("batch manifest: an unknown key",
         _manifest("homes:\n  - {name: a, train: scan, scan2: scan}\n"), "homes.yaml",
         "homes.0.scan2: Extra inputs are not permitted"),
@@ -211,16 +220,41 @@ def _tree(folder: Path) -> dict[str, str]:
 
 
 @pytest.mark.parametrize("row", CATALOGUE, ids=[r.input for r in CATALOGUE])
-def test_bad_input_is_one_line_exit_2_and_nothing_changed(ssod, tmp_path, row):
+def test_bad_input_is_one_line_exit_2_and_nothing_changed(ssod, tmp_path, row, monkeypatch):
     args = row.build(tmp_path)
     before = _tree(tmp_path / "in")
+    if row.disk_full_after is not None:
+        monkeypatch.setattr(os, "fsync", _fills_up_after(row.disk_full_after))
     code, out, err = ssod(*args)
     lines = err.strip().splitlines()
+    if row.disk_full_after is not None:
+        lines = [line for line in lines if "━" not in line]  # the progress bar of the stage
     assert code == 2, (code, out, err)
     assert len(lines) == 1 and lines[0].startswith("error: "), err
-    assert str(tmp_path / "in" / row.names) in lines[0] and row.says in lines[0], lines[0]
+    assert str(tmp_path / row.under / row.names) in lines[0] and row.says in lines[0], lines[0]
     assert _tree(tmp_path / "in") == before  # the input is only ever read
-    assert {p.name for p in tmp_path.iterdir()} <= {"in"}  # nothing written beside it
+    if row.disk_full_after is None:
+        assert {p.name for p in tmp_path.iterdir()} <= {"in"}  # nothing written beside it
+        return
+    written = [p for p in (tmp_path / "out").rglob("*") if p.is_file()]
+    assert len(written) == row.disk_full_after  # whole files only, no temporary one left
+    for path in written:
+        if path.suffix == ".json":
+            json.loads(path.read_text())
+
+
+def _fills_up_after(files: int) -> Callable[[int], None]:
+    """``os.fsync`` on a device that is full once ``files`` files were synced."""
+    synced = []
+    real = os.fsync
+
+    def fsync(fd: int) -> None:
+        if len(synced) >= files:
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+        synced.append(fd)
+        real(fd)
+
+    return fsync
 
 
 def test_the_readme_catalogue_lists_every_row():

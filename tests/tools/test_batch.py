@@ -9,27 +9,14 @@ from pathlib import Path
 import pytest
 import yaml
 
+from tests.tools.conftest import run_files
 from tools import batch
 from tools.batch import SUMMARY_JSON, SUMMARY_MD, mean_figures, read_manifest, tasks_of
 from tools.config import SsodConfig
-from tools.pipeline import STAGES_JSON, STAGES_LOCK
-from tools.runs import TIMINGS
-
-BOOKKEEPING = {STAGES_JSON, STAGES_LOCK, TIMINGS}  # what the stages took, not what they found
-
-
-def _files(run: Path, written_in: Path) -> dict[str, bytes]:
-    """Every file of a run folder (images, maps and models too), the folder it was written
-    in replaced, bookkeeping left out."""
-    return {
-        str(p.relative_to(run)): p.read_bytes().replace(str(written_in).encode(), b"RUN")
-        for p in sorted(run.rglob("*"))
-        if p.is_file() and p.name not in BOOKKEEPING
-    }
 
 
 def _differing(got: Path, want: Path, want_written_in: Path) -> list[str]:
-    mine, theirs = _files(got, got), _files(want, want_written_in)
+    mine, theirs = run_files(got, got), run_files(want, want_written_in)
     assert sorted(mine) == sorted(theirs)
     return [name for name in theirs if mine[name] != theirs[name]]
 

@@ -369,6 +369,16 @@ def test_console_script(tmp_path):
     assert "ssod synth --out" in done.stdout
 
 
+def test_a_repeated_frame_is_a_warning_and_the_command_goes_on(tmp_path, ssod):
+    from tests.mapping.builders import write_tum
+
+    folder = write_tum(tmp_path / "seq", rgb_times=(0.0, 0.1, 0.1, 0.2))
+    code, stdout, err = ssod("info", folder)
+    assert code == 0, err
+    assert one_line(err).startswith("warning: ") and "repeats line 4; frame dropped" in err
+    assert "frames │ 3 " in flat(stdout)
+
+
 def test_import_makes_a_robot_log_a_folder_every_command_reads(tmp_path, ssod):
     from rosbags.typesys import Stores
 
