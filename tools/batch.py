@@ -325,11 +325,15 @@ def _run_tasks(executor, homes: list[Home], plans: dict, config: SsodConfig, pro
             pending.append(executor.submit(f"{home.name}/{task.group}", plain, task, after, cpus))
         if progress:
             progress(home.name, 0, len(plans[home.name]))
+    total = len(pending)
+    if progress:
+        progress("all tasks", 0, total)
     while pending:
         key, outcome = executor.next_done(pending)
         pending.remove(key)
         outcomes[key] = outcome
         if progress:
+            progress("all tasks", len(outcomes), total, f"{len(pending)} to go")
             name, group = key.split("/", 1)
             done = sum(1 for k in outcomes if k.startswith(f"{name}/"))
             failed = isinstance(outcome, BaseException)
