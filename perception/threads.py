@@ -20,11 +20,15 @@ def available_cores() -> int:
         return os.cpu_count() or 1
 
 
-def use_torch_threads(threads: int) -> int:
-    """Sets torch's intra-op threads to ``threads`` (0: every available core); returns it."""
+def torch_threads(threads: int) -> int:
+    """The threads torch computes with under the config's ``threads`` (0: every core)."""
+    return threads or available_cores()
+
+
+def use_torch_threads(threads: int) -> None:
+    """Sets torch's intra-op threads as ``torch_threads`` has them."""
     import torch
 
-    count = threads or available_cores()
+    count = torch_threads(threads)
     if torch.get_num_threads() != count:
         torch.set_num_threads(count)
-    return count

@@ -23,13 +23,12 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
 
-import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from mapping import imageio
 from mapping.errors import InputError
-from tools.config import SsodConfig, merged, validated
-from tools.pipeline import STAGES_JSON, TEST, headline, stage_names, stages_for
+from tools.config import SsodConfig, first_problem, merged, read_yaml, validated
+from tools.pipeline import TEST, headline, read_stages, stage_names, stages_for
 
 Progress = Callable[..., None]
 SUMMARY_JSON = "summary.json"
@@ -77,7 +76,6 @@ class Home:
 class Task:
     """A part of a home's run: ``stages`` (those of the run it holds), the tasks it waits for."""
 
-    home: str
     group: str
     stages: tuple[str, ...]
     after: tuple[str, ...]
@@ -98,22 +96,9 @@ def read_manifest(path: Path, out: Path, config: SsodConfig) -> list[Home]:
     and the home's own); every problem is an InputError naming the manifest."""
     path = Path(path)
     try:
-        data = yaml.safe_load(path.read_text())
-    except FileNotFoundError:
-        raise InputError(path, "manifest does not exist") from None
-    except IsADirectoryError:
-        raise InputError(path, "is a folder, not a manifest") from None
-    except (OSError, UnicodeDecodeError) as err:
-        raise InputError(path, f"cannot be read as text: {err}") from None
-    except yaml.YAMLError as err:
-        line = getattr(getattr(err, "problem_mark", None), "line", None)
-        raise InputError(path, "not valid YAML", None if line is None else line + 1) from None
-    try:
-        manifest = Manifest.model_validate(data)
+        manifest = Manifest.model_validate(read_yaml(path, "manifest"))
     except ValidationError as err:
-        first = err.errors()[0]
-        where = ".".join(str(p) for p in first["loc"]) or "manifest"
-        raise InputError(path, f"{where}: {first['msg']}") from None
+        raise InputError(path, first_problem(err, "manifest")) from None
     names = [h.name for h in manifest.homes]
     for name in names:
         if not NAME.fullmatch(name):
@@ -154,30 +139,18 @@ def tasks_of(home: Home) -> list[Task]:
             continue
         present.add(group)
         waits = tuple(a for a in after if a in present)
-        tasks.append(Task(home.name, group, mine, waits, gpu=group == "training"))
+        tasks.append(Task(group, mine, waits, gpu=group == "training"))
     return tasks
 
 
-def run_group(home: dict, stages: list[str], *_after) -> dict:
-    """One task: the home's ``stages`` (``home`` as ``_plain`` wrote it; ``_after`` are the
-    results of the tasks it waited for, which Ray hands over once they are done)."""
+def run_group(home: Home, stages: list[str], *_after) -> dict:
+    """One task: the home's ``stages`` (``_after`` are the results of the tasks it waited for,
+    which Ray hands over once they are done)."""
     from tools.pipeline import run
 
     started = time.perf_counter()
-    config = SsodConfig.model_validate(home["config"])
-    test = Path(home["test"]) if home["test"] else None
-    result = run(Path(home["train"]), Path(home["out"]), config, test, only=stages, beside=False)
+    result = run(home.train, home.out, home.config, home.test, only=stages, beside=False)
     return {"stages": result["stages"], "seconds": time.perf_counter() - started}
-
-
-def _plain(home: Home) -> dict:
-    return {
-        "name": home.name,
-        "train": str(home.train),
-        "test": str(home.test) if home.test else None,
-        "out": str(home.out),
-        "config": home.config.model_dump(mode="json"),
-    }
 
 
 class OneAfterAnother:
@@ -187,11 +160,11 @@ class OneAfterAnother:
     kind = "one after another (Ray is not installed)"
 
     def __init__(self) -> None:
-        self._queue: list[tuple[str, dict, Task, list[str]]] = []
+        self._queue: list[tuple[str, Home, Task, list[str]]] = []
         self._failed: dict[str, BaseException] = {}
         self.resources: dict = {}
 
-    def submit(self, key: str, home: dict, task: Task, after: list[str], cpus: float) -> str:
+    def submit(self, key: str, home: Home, task: Task, after: list[str], cpus: float) -> str:
         self._queue.append((key, home, task, after))
         return key
 
@@ -235,7 +208,7 @@ class RayTasks:
         self._remote = ray.remote(max_retries=retries, retry_exceptions=retry)(run_group)
         self._refs: dict = {}
 
-    def submit(self, key: str, home: dict, task: Task, after: list[str], cpus: float) -> str:
+    def submit(self, key: str, home: Home, task: Task, after: list[str], cpus: float) -> str:
         upstream = [self._refs[a] for a in after]
         options = {"num_cpus": cpus, "num_gpus": self._gpus if task.gpu else 0, "name": key}
         self._refs[key] = self._remote.options(**options).remote(home, list(task.stages),
@@ -279,7 +252,7 @@ def run_batch(
     progress: Progress | None = None,
 ) -> dict:
     """Every home of ``manifest`` into ``out/<name>``; returns the summary (also written)."""
-    from tools.runs import named_sequence
+    from tools.runs import refuse_other_sequence
 
     clock = time.perf_counter()
     out = Path(out)
@@ -288,9 +261,8 @@ def run_batch(
     plans = {}
     for home in homes:
         for folder, seq in (("", home.train), (TEST, home.test)):
-            existing = seq and named_sequence(home.out / folder / "run.json")
-            if existing and existing != str(seq):
-                raise InputError(home.out / folder, f"already a run folder of {existing}")
+            if seq is not None:
+                refuse_other_sequence(home.out / folder, seq)
         plans[home.name] = tasks_of(home)
     if address is None and not ray_available():
         warnings.warn(
@@ -312,17 +284,16 @@ def run_batch(
 
 def _run_tasks(executor, homes: list[Home], plans: dict, config: SsodConfig, progress) -> dict:
     """Each task's result or error by ``home/group``, submitted in dependency order."""
-    from perception.threads import available_cores
+    from perception.threads import torch_threads
 
-    threads = config.perception.embedding.threads or available_cores()
+    threads = torch_threads(config.perception.embedding.threads)
     heavy = config.batch.training_cpus or min(threads, executor.resources.get("CPU", threads))
     pending, outcomes = [], {}
     for home in homes:
-        plain = _plain(home)
         for task in plans[home.name]:
             cpus = config.batch.scan_cpus if "scan" in task.group else heavy
             after = [f"{home.name}/{a}" for a in task.after]
-            pending.append(executor.submit(f"{home.name}/{task.group}", plain, task, after, cpus))
+            pending.append(executor.submit(f"{home.name}/{task.group}", home, task, after, cpus))
         if progress:
             progress(home.name, 0, len(plans[home.name]))
     total = len(pending)
@@ -347,11 +318,11 @@ def _summary(manifest, out, homes, plans, outcomes, executor, clock) -> dict:
 
     rows = []
     for home in homes:
-        tasks, error = [], None
+        tasks, failure = [], None
         for task in plans[home.name]:
             outcome = outcomes[f"{home.name}/{task.group}"]
             if isinstance(outcome, BaseException):
-                error = error or _error_line(outcome)
+                failure = failure or outcome
                 tasks.append({"group": task.group, "status": "failed"})
             else:
                 tasks.append({"group": task.group, "status": "done", **outcome})
@@ -361,8 +332,9 @@ def _summary(manifest, out, homes, plans, outcomes, executor, clock) -> dict:
         rows.append({
             "name": home.name,
             "out": str(home.out),
-            "status": "failed" if error else "done",
-            "error": error,
+            "status": "failed" if failure else "done",
+            "error": _error_line(failure) if failure else None,
+            "bad_input": isinstance(failure, InputError),
             "tasks": tasks,
             "stage_seconds": finished_stage_seconds(home.out),
             "headline": dict(headline(metrics)),
@@ -437,11 +409,7 @@ def summary_markdown(summary: dict) -> str:
 def finished_stage_seconds(run: Path) -> dict[str, float]:
     """Each finished stage's seconds as the run folder's stages.json has them (a failed task's
     stages that finished before the failure included)."""
-    path = Path(run) / STAGES_JSON
-    if not path.is_file():
-        return {}
-    stages = json.loads(path.read_text()).get("stages", {})
-    return {name: entry.get("seconds") for name, entry in stages.items()}
+    return {name: entry.get("seconds") for name, entry in read_stages(run)["stages"].items()}
 
 
 def _cell(value) -> str:

@@ -621,8 +621,7 @@ def batch_command(
     for home in failed:
         errors.print(f"{home['name']}: {home['error']}", markup=False, soft_wrap=True)
     if failed:
-        bad_input = all(h["error"].startswith("error:") for h in failed)
-        raise typer.Exit(2 if bad_input else 1)
+        raise typer.Exit(2 if all(h["bad_input"] for h in failed) else 1)
 
 
 @app.command("compare")

@@ -604,12 +604,24 @@ def load_config(path: Path | None = None, base: dict | None = None) -> SsodConfi
     if path is None:
         return validated(base or {}, "preset")
     path = Path(path)
+    data = read_yaml(path, "config file") or {}
+    if not isinstance(data, dict):
+        raise InputError(path, "config must be a mapping of sections")
+    # A section whose lines are all commented out reads as null: it means "the defaults".
+    data = {k: {} if v is None else v for k, v in data.items()}
+    return validated(merged(base or {}, data), path)
+
+
+def read_yaml(path: Path, what: str):
+    """The YAML document in ``path`` (a ``what``: a config file, a manifest); every way it
+    cannot be read is one InputError naming the file (and the line, for bad YAML)."""
+    path = Path(path)
     try:
-        data = yaml.safe_load(path.read_text()) or {}
+        return yaml.safe_load(path.read_text())
     except FileNotFoundError:
-        raise InputError(path, "config file does not exist") from None
+        raise InputError(path, f"{what} does not exist") from None
     except IsADirectoryError:
-        raise InputError(path, "is a folder, not a config file") from None
+        raise InputError(path, f"is a folder, not a {what}") from None
     except OSError as err:
         raise InputError(path, f"cannot be read: {err.strerror or err}") from None
     except UnicodeDecodeError:
@@ -617,11 +629,14 @@ def load_config(path: Path | None = None, base: dict | None = None) -> SsodConfi
     except yaml.YAMLError as err:
         line = getattr(getattr(err, "problem_mark", None), "line", None)
         raise InputError(path, "not valid YAML", None if line is None else line + 1) from None
-    if not isinstance(data, dict):
-        raise InputError(path, "config must be a mapping of sections")
-    # A section whose lines are all commented out reads as null: it means "the defaults".
-    data = {k: {} if v is None else v for k, v in data.items()}
-    return validated(merged(base or {}, data), path)
+
+
+def first_problem(err: ValidationError, whole: str = "config") -> str:
+    """A pydantic error as one line: where (dotted) and what, and how many more there are."""
+    first = err.errors()[0]
+    where = ".".join(str(p) for p in first["loc"]) or whole
+    more = f" (and {err.error_count() - 1} more)" if err.error_count() > 1 else ""
+    return f"{where}: {first['msg']}{more}"
 
 
 def merged(base: dict, over: dict) -> dict:
@@ -666,10 +681,7 @@ def validated(data: dict, source: str | Path = "<config>") -> SsodConfig:
     try:
         return SsodConfig.model_validate(data)
     except ValidationError as err:
-        first = err.errors()[0]
-        where = ".".join(str(p) for p in first["loc"]) or "config"
-        more = f" (and {err.error_count() - 1} more)" if err.error_count() > 1 else ""
-        raise InputError(source, f"{where}: {first['msg']}{more}") from None
+        raise InputError(source, first_problem(err)) from None
 
 
 def with_overrides(config: SsodConfig, section: str, **values) -> SsodConfig:

@@ -214,7 +214,7 @@ def run(
     if from_stage is not None and from_stage not in names:
         raise InputError(out, f"no stage {from_stage!r} in this run: one of {', '.join(names)}")
     redo = set(names[names.index(from_stage) :]) if from_stage else set()
-    record = _read_stages(out)
+    record = read_stages(out)
     keys: dict[str, str] = {}
     dumped = config.model_dump(mode="json")
     for stage in stages:
@@ -280,7 +280,7 @@ def _locked_record(out: Path) -> Iterator[dict]:
 
     with open(out / STAGES_LOCK, "a") as lock:
         fcntl.flock(lock, fcntl.LOCK_EX)
-        record = _read_stages(out)
+        record = read_stages(out)
         yield record
         _write_stages(out, record)
 
@@ -379,8 +379,9 @@ def stage_key(stage: Stage, dumped: dict, sequences: dict, keys: dict[str, str])
     return hashlib.sha256(json.dumps(document, sort_keys=True).encode()).hexdigest()[:16]
 
 
-def _read_stages(out: Path) -> dict:
-    path = out / STAGES_JSON
+def read_stages(out: Path) -> dict:
+    """The run's stages.json ({"stages": {name: {key, seconds}}, "started": {name: key}})."""
+    path = Path(out) / STAGES_JSON
     if not path.is_file():
         return {"stages": {}, "started": {}}
     try:

@@ -24,13 +24,17 @@ def start_run(out: Path, sequence: Path) -> None:
     """Create the run folder ``out`` and name the sequence it is about in ``run.json``; a run
     folder of another sequence is refused (its results would be mixed with the new ones)."""
     out = Path(out)
-    resolved = str(Path(sequence).resolve())
-    existing = named_sequence(out / RUN_JSON)
-    if existing is not None and existing != resolved:
-        raise InputError(out, f"already a run folder of {existing}: choose another folder")
+    refuse_other_sequence(out, sequence)
     out.mkdir(parents=True, exist_ok=True)
-    record = {"sequence": resolved}
+    record = {"sequence": str(Path(sequence).resolve())}
     imageio.atomic_write_text(out / RUN_JSON, json.dumps(record, indent=2))
+
+
+def refuse_other_sequence(out: Path, sequence: Path) -> None:
+    """An InputError where ``out`` is already the run folder of another sequence."""
+    existing = named_sequence(Path(out) / RUN_JSON)
+    if existing is not None and existing != str(Path(sequence).resolve()):
+        raise InputError(out, f"already a run folder of {existing}: choose another folder")
 
 
 def named_sequence(path: Path) -> str | None:

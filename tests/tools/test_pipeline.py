@@ -11,10 +11,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from tests.tools.conftest import QUICK
+from tests.tools.conftest import QUICK, run_files
 from tools.pipeline import STAGES_JSON, stage_names
 from tools.report import report_metrics
-from tools.runs import TIMINGS, lookup
+from tools.runs import lookup
 
 
 def _statuses(stdout: str) -> dict[str, str]:
@@ -149,17 +149,11 @@ def test_a_stage_beside_another_runs_in_its_own_process_and_hands_back_errors(tm
 
 # ---- determinism and crash safety: runs in other processes against the first run ----
 
-BOOKKEEPING = {STAGES_JSON, TIMINGS}  # what a stage took, not what it found
-
 
 def _results(run: Path, written_in: Path) -> dict[str, bytes]:
-    """Every JSON and CSV file of the run folder by relative path, the path of the folder
-    they were written in replaced, bookkeeping left out."""
-    return {
-        str(p.relative_to(run)): p.read_bytes().replace(str(written_in).encode(), b"RUN")
-        for p in sorted(run.rglob("*"))
-        if p.suffix in (".json", ".csv") and p.name not in BOOKKEEPING and p.is_file()
-    }
+    """Every JSON and CSV file of the run folder (``run_files``, bookkeeping left out)."""
+    files = run_files(run, written_in)
+    return {name: data for name, data in files.items() if name.endswith((".json", ".csv"))}
 
 
 def _command(args: list, out: Path) -> list[str]:
