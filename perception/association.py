@@ -302,14 +302,11 @@ def covisible_pairs(
     if len(posed) < 2:
         return np.zeros((0, 2), np.int64)
     poses = np.stack([views[i].T_world_cam for i in posed])
-    centres, axes = poses[:, :3, 3], poses[:, :3, 2]
-    near = np.linalg.norm(centres[:, None] - centres[None], axis=2) <= max_distance_m
-    alike = axes @ axes.T >= np.cos(np.radians(max_angle_deg))
+    later_of = _near_alike_later(poses, max_distance_m, max_angle_deg)
     rng = np.random.default_rng(seed)
     samples_of = {i: _sample_points(views[i], samples, rng) for i in posed}
     pairs = []
-    for a in range(len(posed)):
-        later = np.flatnonzero(near[a, a + 1 :] & alike[a, a + 1 :]) + a + 1
+    for a, later in enumerate(later_of):
         kept = []
         for b in later:
             k, l = posed[a], posed[b]
@@ -325,6 +322,23 @@ def covisible_pairs(
             ]
         pairs.extend((posed[a], l) for l in kept)
     return np.array(pairs, np.int64).reshape(-1, 2)
+
+
+def _near_alike_later(poses: np.ndarray, max_distance_m: float, max_angle_deg: float):
+    """For each camera of ``poses`` (N,4,4), the later ones (ascending) whose centres lie within
+    ``max_distance_m`` and whose optical axes within ``max_angle_deg``: a KD-tree's neighbours,
+    so memory grows with the pairs found, not with N^2 (a long tour's thousands of frames)."""
+    from scipy.spatial import cKDTree
+
+    centres, axes = poses[:, :3, 3], poses[:, :3, 2]
+    near = cKDTree(centres).query_pairs(max_distance_m, output_type="ndarray")
+    a, b = np.sort(near, axis=1).T if len(near) else (np.zeros(0, np.int64),) * 2
+    alike = np.einsum("ij,ij->i", axes[a], axes[b]) >= np.cos(np.radians(max_angle_deg))
+    a, b = a[alike], b[alike]
+    order = np.lexsort((b, a))
+    a, b = a[order], b[order]
+    starts = np.searchsorted(a, np.arange(len(poses) + 1))
+    return [b[starts[i] : starts[i + 1]] for i in range(len(poses))]
 
 
 def _sample_points(view: DepthView, count: int, rng: np.random.Generator) -> np.ndarray:

@@ -174,13 +174,21 @@ def _progress_ticker():
     """
     bar = _progress()
     tasks: dict[str, int] = {}
+    totals: dict[str, int] = {}
 
     def tick(task: str, done: int, total: int, note: str = "") -> None:
         if not tasks:
             bar.start()
         if task not in tasks:
             tasks[task] = bar.add_task(task, total=total, note="")
-        bar.update(tasks[task], completed=done, note=note)
+        # The pipeline opens a stage's bar at 0/1 and closes it at 1/1; a stage that counted
+        # its own work (frames, steps) in between keeps its count, and its last note.
+        finished = done >= total
+        if finished and totals.get(task, 0) > total:
+            done = total = totals[task]
+        totals[task] = total
+        fields = {"note": note} if note or not finished else {}
+        bar.update(tasks[task], completed=done, total=total, **fields)
 
     return bar, tick
 

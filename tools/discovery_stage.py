@@ -82,9 +82,9 @@ def discover(
         )
         sweep = []
         for n, b in enumerate(cfg.sweep):
-            if progress:
-                progress("bandwidth sweep", n, len(cfg.sweep))
             swept = cluster_labels(vectors, b, cfg, chosen) if b != bandwidth else labels
+            if progress:
+                progress("bandwidth sweep", n + 1, len(cfg.sweep))
             s = discovery_scores(swept[annotated], gt, cfg.min_members)
             sweep.append(
                 {"bandwidth": b, "precision": s["precision"], "recall": s["recall"],

@@ -22,7 +22,9 @@ mAP is AP at IoU 0.5 per instance (pycocotools), averaged over instances, then o
 from __future__ import annotations
 
 import json
+import shutil
 import time
+import warnings
 from collections.abc import Callable
 from pathlib import Path
 
@@ -71,7 +73,13 @@ from tools.seqinfo import open_configured
 
 Progress = Callable[..., None]
 FEWSHOT = "fewshot"
+SCORED = ("ssod_dist", "baseline", "ssod_cluster")  # the metrics sections fewshot writes
 DETECTOR_FORMAT = "ssod-detector-1"
+
+
+class NoSharedInstanceError(InputError):
+    """The two scans annotate no instance in common: there is nothing to score few-shot
+    detection on."""
 
 
 def fewshot(
@@ -80,8 +88,13 @@ def fewshot(
     config: SsodConfig,
     labels: Path | None = None,
     progress: Progress | None = None,
+    unscored_ok: bool = False,
 ) -> dict:
-    """Every few-shot method trained on ``train_run``'s scan and scored on ``test_run``'s."""
+    """Every few-shot method trained on ``train_run``'s scan and scored on ``test_run``'s.
+
+    Scans that annotate no instance in common raise ``NoSharedInstanceError``; with
+    ``unscored_ok`` (``ssod run``, whose later stages need no few-shot figures) it is a warning
+    instead, the empty ground truth written and ``fewshot.unscored`` in the metrics saying why."""
     train_run, test_run = Path(train_run), Path(test_run)
     cfg = config.fewshot
     started = time.perf_counter()
@@ -99,10 +112,21 @@ def fewshot(
     labelled = labelled_table(train_seq, train_table)
     kind = labelled.gt_instance  # instance id of an annotated box, 0 for a background proposal
     instances = evaluated_instances(labelled, test_seq)
-    if not instances:
-        raise InputError(test_seq.path, "no instance is annotated in both scans")
     gt = coco.ground_truth(coco_images(test_seq), instances)
     out = test_run / FEWSHOT
+    if not instances:
+        unshared = NoSharedInstanceError(
+            test_seq.path, f"no instance is annotated both here and in {train_seq.path}"
+        )
+        if not unscored_ok:
+            raise unshared
+        warnings.warn(f"{unshared}: few-shot detection is not scored", stacklevel=2)
+        shutil.rmtree(out, ignore_errors=True)  # an earlier run's detections and figures
+        out.mkdir()
+        imageio.atomic_write_text(out / "coco_gt.json", json.dumps(gt))
+        merge_metrics(test_run, drop=SCORED, fewshot={"train_run": str(train_run),
+                      "instances": 0, "unscored": unshared.problem})  # fmt: skip
+        return {}
     (out / "detections").mkdir(parents=True, exist_ok=True)
     imageio.atomic_write_text(out / "coco_gt.json", json.dumps(gt))
 

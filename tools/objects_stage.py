@@ -26,11 +26,11 @@ from discovery.evaluation import discovery_scores
 from discovery.moved import changes, moved_scores
 from discovery.objectmap import (
     Geometry,
+    alignment_to_truth,
     cleaned,
     geometry_of,
     merged_groups,
     nearest_centroid_errors,
-    rigid_alignment,
 )
 from mapping import imageio
 from mapping.annotations import read_instance_boxes
@@ -303,15 +303,15 @@ def _frames_seen(seq: Sequence) -> dict[int, int]:
 
 
 def _to_truth(seq: Sequence, poses, source: str) -> np.ndarray:
-    """Map frame -> ground-truth world: identity for ground-truth poses, else the rigid
-    alignment of the camera centres (as ATE aligns them)."""
+    """Map frame -> ground-truth world: identity for ground-truth poses (or none to align to),
+    else the alignment of the estimate onto them (as ATE aligns it)."""
     if source == "gt" or not seq.has_poses:
         return np.eye(4)
-    both = [(p[:3, 3], seq.pose(i)[:3, 3]) for i, p in enumerate(poses)
+    both = [(p, seq.pose(i)) for i, p in enumerate(poses)
             if p is not None and seq.pose(i) is not None]  # fmt: skip
-    if len(both) < 3:
+    if not both:
         return np.eye(4)
-    return rigid_alignment(np.array([a for a, _ in both]), np.array([b for _, b in both]))
+    return alignment_to_truth([a for a, _ in both], [b for _, b in both])
 
 
 def write_object_map(base: Path, out: Path, shapes: list[Geometry],

@@ -103,7 +103,7 @@ def _discover(folder: str):
 def _fewshot(out, sequences, config, resume, progress):
     from tools.fewshot_stage import fewshot
 
-    return fewshot(out, out / TEST, config, progress=progress)
+    return fewshot(out, out / TEST, config, progress=progress, unscored_ok=True)
 
 
 def _export(folder: str):
@@ -243,6 +243,8 @@ def run(
                 if progress:
                     progress(stage.name, 0, 1)
                 stage.run(out, sequences, config, resume, progress)
+            if progress:
+                progress(stage.name, 1, 1)
             seconds = time.perf_counter() - started
             with _locked_record(out) as now:
                 now["stages"][stage.name] = {"key": keys[stage.name], "seconds": seconds}

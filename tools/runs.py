@@ -106,11 +106,11 @@ def lookup(metrics: dict, dotted: str):
     return value
 
 
-def merge_metrics(run: Path, **sections: dict) -> dict:
+def merge_metrics(run: Path, drop: tuple[str, ...] = (), **sections: dict) -> dict:
     """``metrics.json`` with ``sections`` replaced (their timings merged into
-    ``timings.json``), written back atomically."""
+    ``timings.json``) and the sections named in ``drop`` taken out, written back atomically."""
     results, timings = split_timings(finite(sections))
-    metrics = read_metrics(run)
+    metrics = {k: v for k, v in read_metrics(run).items() if k not in drop}
     metrics.update(results)
     imageio.atomic_write_text(Path(run) / METRICS, json.dumps(metrics, indent=2))
     _merge_timings(run, timings)

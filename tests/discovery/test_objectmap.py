@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from discovery.objectmap import (
+    alignment_to_truth,
     cleaned,
     geometry_of,
     merged_groups,
@@ -74,3 +75,18 @@ def test_rigid_alignment_recovers_a_perturbed_transform():
     )
     T = rigid_alignment(estimate, truth)
     np.testing.assert_allclose(T, T_true, atol=0.01)
+
+
+@pytest.mark.parametrize("centres", ["a straight drive", "a turn in place", "two frames"])
+def test_the_estimate_is_aligned_to_the_truth_where_its_centres_cannot_fix_a_rotation(centres):
+    from scipy.spatial.transform import Rotation
+
+    n = {"a straight drive": 20, "a turn in place": 12, "two frames": 2}[centres]
+    truth = []
+    for k in range(n):
+        along = 0.0 if centres == "a turn in place" else 0.1 * k
+        yaw = 30.0 * k if centres == "a turn in place" else 2.0
+        truth.append(make_T(Rotation.from_euler("z", yaw, degrees=True).as_matrix(), [along, 0, 1]))
+    T_true = make_T(Rotation.from_euler("zyx", [25, 5, 0], degrees=True).as_matrix(), [1, -2, 0])
+    estimate = [np.linalg.inv(T_true) @ T for T in truth]
+    np.testing.assert_allclose(alignment_to_truth(estimate, truth), T_true, atol=1e-9)

@@ -139,3 +139,26 @@ def test_box_iou_of_projection_is_symmetric_for_the_improved_rule():
     i, j, iou = _associated(view_k, view_l, boxes_k, boxes_l, AssociationRule())
     assert list(zip(i, j)) == [(0, 0)]
     assert iou[0] == pytest.approx(box_iou(boxes_l, boxes_l)[0, 0])
+
+
+def test_candidate_cameras_are_those_every_pair_checked_finds():
+    from scipy.spatial.transform import Rotation
+
+    from perception.association import _near_alike_later
+
+    rng = np.random.default_rng(4)
+    n = 300
+    poses = np.stack([
+        make_T(Rotation.from_euler("y", rng.uniform(-180, 180), degrees=True).as_matrix(),
+               rng.uniform(-6, 6, 3) * [1, 0.1, 1])
+        for _ in range(n)
+    ])  # fmt: skip
+    poses[7] = poses[3]  # a grid scan's cameras share centres
+    centres, axes = poses[:, :3, 3], poses[:, :3, 2]
+    near = np.linalg.norm(centres[:, None] - centres[None], axis=2) <= 3.0
+    alike = axes @ axes.T >= np.cos(np.radians(70.0))
+    want = [np.flatnonzero(near[a, a + 1 :] & alike[a, a + 1 :]) + a + 1 for a in range(n)]
+    got = _near_alike_later(poses, 3.0, 70.0)
+    assert len(got) == n and sum(map(len, want)) > n
+    assert all(np.array_equal(g, w) for g, w in zip(got, want))
+    assert 7 in got[3]

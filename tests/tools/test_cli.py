@@ -228,13 +228,15 @@ def test_interrupted_synth_leaves_no_folder(ssod, monkeypatch, tmp_path, tiny_ya
 @pytest.fixture
 def demo_yaml(tmp_path) -> Path:
     """The perception tests' two-scan world and the quick pipeline settings, over the demo
-    preset."""
+    preset; the world's own poses (estimating them is the mapping and compare tests')."""
     from tests.conftest import perception_synth_config
     from tests.tools.conftest import QUICK
 
-    synth = perception_synth_config().model_dump(mode="json")
+    config = yaml.safe_load(QUICK)
+    config["mapping"]["poses"] = "gt"
+    config["synth"] = perception_synth_config().model_dump(mode="json")
     path = tmp_path / "demo.yaml"
-    path.write_text(QUICK + yaml.safe_dump({"synth": synth}))
+    path.write_text(yaml.safe_dump(config))
     return path
 
 
@@ -395,3 +397,16 @@ def test_import_makes_a_robot_log_a_folder_every_command_reads(tmp_path, ssod):
     assert code == 0 and "tum" in stdout, err
     code, _, err = ssod("import", bag, "--out", tmp_path / "seq")  # never over what exists
     assert code == 2 and "not empty" in one_line(err)
+
+
+def test_a_stage_bar_closes_at_its_own_count_and_keeps_its_note():
+    bar, tick = cli._progress_ticker()
+    tick("map", 0, 1)  # the pipeline opens each stage's bar ...
+    tick("map", 12, 30)  # ... the stage counts its frames ...
+    tick("map", 30, 30, "loss 0.5")
+    tick("map", 1, 1)  # ... and the pipeline closes it
+    tick("export", 0, 1)  # a stage that counts nothing of its own
+    tick("export", 1, 1)
+    cli._stop(bar)
+    shown = {t.description: (t.completed, t.total, t.fields["note"]) for t in bar.tasks}
+    assert shown == {"map": (30, 30, "loss 0.5"), "export": (1, 1, "")}

@@ -197,3 +197,35 @@ def test_the_paper_detector_fine_tunes_faster_rcnn_and_detect_applies_it(
     assert "frcnn" in stdout and len(list((out / "frames").glob("*.jpg"))) == len(images)
     detections = json.loads((out / "detections.json").read_text())
     assert {d["image_id"] for d in detections} <= {i["id"] for i in images}
+
+
+def test_scans_without_a_shared_instance_are_refused_by_fewshot_and_left_unscored_by_run(
+    ssod, discovered, perception_world, tmp_path
+):
+    from tools.config import SsodConfig
+    from tools.fewshot_stage import fewshot
+
+    root, cfg, _ = discovered
+    scene = tmp_path / "grid_2"  # the test scan with every box taken off
+    shutil.copytree(perception_world / "grid_2", scene)
+    shutil.copy(perception_world / "instance_id_map.txt", tmp_path)
+    shutil.copy(perception_world / "instance_categories.txt", tmp_path)
+    notes = json.loads((scene / "annotations.json").read_text())
+    for note in notes.values():
+        note["bounding_boxes"] = []
+    (scene / "annotations.json").write_text(json.dumps(notes))
+    (scene / "box_visibility.json").write_text(json.dumps({name: [] for name in notes}))
+    test_run = tmp_path / "g2"
+    shutil.copytree(root / "g2", test_run)
+    shutil.rmtree(test_run / "fewshot")
+    record = json.loads((test_run / "run.json").read_text())
+    (test_run / "run.json").write_text(json.dumps(record | {"sequence": str(scene)}))
+
+    code, _, err = ssod("-c", cfg, "fewshot", root / "g1", test_run)
+    assert code == 2 and "no instance is annotated both here and in" in err
+    assert not (test_run / "fewshot").exists()
+    with pytest.warns(UserWarning, match="few-shot detection is not scored"):
+        assert fewshot(root / "g1", test_run, SsodConfig(), unscored_ok=True) == {}
+    m = json.loads((test_run / "metrics.json").read_text())
+    assert m["fewshot"]["instances"] == 0 and "ssod_dist" not in m
+    assert json.loads((test_run / "fewshot" / "coco_gt.json").read_text())["annotations"] == []

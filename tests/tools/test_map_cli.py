@@ -115,13 +115,15 @@ def test_align_refuses_a_voxel_of_zero(ssod, tmp_path):
     assert code == 2 and "voxel" in err
 
 
-def test_estimated_poses_and_maps_are_bit_identical_run_to_run(ssod, tiny_world, tmp_path):
+def test_estimated_poses_and_maps_are_bit_identical_run_to_run(
+    ssod, tiny_world, quick_config, tmp_path
+):
     # Open3D's parallel ICP and odometry differ in the last bits from run to run unless it
     # runs on one thread (mapping.pose_threads = 1, the default).
     for scan in ("trajectory_1", "grid_1"):
         runs = [tmp_path / f"{scan}_{n}" for n in (1, 2)]
         for out in runs:
-            assert ssod("map", tiny_world / scan, "--out", out)[0] == 0
+            assert ssod("-c", quick_config, "map", tiny_world / scan, "--out", out)[0] == 0
         for name in ("trajectory.tum", "map.ply", "mesh.ply"):
             assert (runs[0] / name).read_bytes() == (runs[1] / name).read_bytes(), (scan, name)
 

@@ -32,9 +32,10 @@ def test_every_stage_writes_its_files_and_metrics(scans):
     assert 0 < e2["queries"] <= e2["queries_all"]
 
 
-def test_association_is_scored_per_pose_source(ssod, scans, perception_world, tmp_path):
+def test_association_is_scored_per_pose_source(ssod, quick_config, tiny_world, tmp_path):
     out = tmp_path / "est"
-    code, _, _ = ssod("map", perception_world / "grid_1", "--out", out, "--poses", "refine")
+    code, _, _ = ssod("-c", quick_config, "map", tiny_world / "trajectory_1", "--out", out,
+                      "--poses", "refine")  # fmt: skip
     assert code == 0
     assert ssod("propose", out)[0] == 0
     code, stdout, _ = ssod("associate", out, "--rule", "paper")

@@ -60,16 +60,12 @@ def test_a_rerun_skips_what_is_up_to_date_and_redoes_what_changed(first_run, sso
     assert code == 0 and ran == stage_names()[stage_names().index("embed_test") :]
     code, _, err = ssod("-c", changed, *args[2:], "--from", "nonsense")
     assert code == 2 and "no stage 'nonsense'" in err
-
-
-def test_a_stage_cut_off_runs_again(first_run, ssod):
-    _, cfg, run, args = first_run
-    assert ssod(*args)[0] == 0  # every stage up to date with this config
+    # A stage cut off (not recorded as finished, its output gone) runs again, alone.
     record = json.loads((run / STAGES_JSON).read_text())
     del record["stages"]["export"]  # as if the process died inside it
     (run / STAGES_JSON).write_text(json.dumps(record))
     (run / "objects.json").unlink()
-    code, stdout, err = ssod(*args)
+    code, stdout, err = ssod("-c", changed, *args[2:])
     statuses = _statuses(stdout)
     assert code == 0 and statuses["export"] == "ran" and statuses["discover"] == "up to date"
     assert (run / "objects.json").is_file()
