@@ -113,6 +113,10 @@ def test_compare_sets_ground_truth_and_estimated_poses_side_by_side(first_run, s
     assert "poses compared" in stdout
     for source in record["sources"]:
         assert (out / source / "report.html").is_file()
+    # Again, every stage up to date: compare.json, its page and both runs the same bytes.
+    first = run_files(out, out)
+    assert ssod("-c", cfg, "compare", world, "--out", out)[0] == 0
+    assert run_files(out, out) == first
 
 
 def _writes(out, sequences, config, resume, progress):
