@@ -132,16 +132,15 @@ def alignment_to_truth(T_est_cams: list[np.ndarray], T_truth_cams: list[np.ndarr
     """4x4 taking the estimate's world to the truth's, from the same frames' camera poses (each
     list (N) of 4x4, N >= 1): the rigid alignment of the camera centres, as ATE aligns them.
     Centres that cannot fix a rotation (a camera that turned in place or drove a straight line)
-    fall back to aligning the first poses, as the ATE does."""
+    fall back to aligning the first poses, as the ATE does (fewer than three centres never fix
+    one: evo's Umeyama refuses them too)."""
     from evo.core.geometry import GeometryException
 
-    if len(T_est_cams) >= 3:
-        centres = [np.array([T[:3, 3] for T in Ts]) for Ts in (T_est_cams, T_truth_cams)]
-        try:
-            return rigid_alignment(*centres)
-        except GeometryException:
-            pass
-    return np.asarray(T_truth_cams[0], np.float64) @ np.linalg.inv(T_est_cams[0])
+    centres = [np.array([T[:3, 3] for T in Ts]) for Ts in (T_est_cams, T_truth_cams)]
+    try:
+        return rigid_alignment(*centres)
+    except GeometryException:
+        return np.asarray(T_truth_cams[0], np.float64) @ np.linalg.inv(T_est_cams[0])
 
 
 def rigid_alignment(source_m: np.ndarray, target_m: np.ndarray) -> np.ndarray:

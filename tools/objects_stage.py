@@ -307,8 +307,8 @@ def _to_truth(seq: Sequence, poses, source: str) -> np.ndarray:
     else the alignment of the estimate onto them (as ATE aligns it)."""
     if source == "gt" or not seq.has_poses:
         return np.eye(4)
-    both = [(p, seq.pose(i)) for i, p in enumerate(poses)
-            if p is not None and seq.pose(i) is not None]  # fmt: skip
+    truth = (seq.pose(i) for i in range(len(poses)))
+    both = [(p, t) for p, t in zip(poses, truth) if p is not None and t is not None]
     if not both:
         return np.eye(4)
     return alignment_to_truth([a for a, _ in both], [b for _, b in both])
