@@ -111,6 +111,17 @@ class BoxPoints:
     def __len__(self) -> int:
         return len(self.starts) - 1
 
+    def centres_m(self) -> np.ndarray:
+        """(n, 3) camera-frame median of each box's points (m), NaN rows for a box without any.
+
+        The median, not the mean: a loose box's few background points do not pull it."""
+        out = np.full((len(self), 3), np.nan)
+        for i in range(len(self)):
+            members = self.index[self.starts[i] : self.starts[i + 1]]
+            if len(members):
+                out[i] = np.median(self.points[members], axis=0)
+        return out
+
 
 def projected_boxes(
     points: BoxPoints,

@@ -451,6 +451,23 @@ class DiscoveryConfig(Section):
         description="Cluster only the object-like proposals (perception.embedding's object_*"
         " thresholds); the rest stay unclustered.",
     )
+    place_radius_m: float = Field(
+        0.4,
+        ge=0,
+        description="Split each appearance cluster into the places its members stand: members"
+        " whose 3D centres (of their foreground depth, placed by the run's poses:"
+        " trajectory.tum, else the sequence's) lie within this of one another (m), in a chain,"
+        " stay together; 0 = appearance alone, as the paper. Chosen on tuning worlds 13 and 14.",
+    )
+    place_depth_width: int = Field(
+        160, ge=16, le=4096, description="Depth is downscaled to this width for the places (px)."
+    )
+    place_foreground_m: float = Field(
+        0.15,
+        gt=0,
+        description="A box's place is the median of its points within this depth behind its"
+        " nearest tenth (m).",
+    )
     sweep: list[float] = Field(
         default_factory=lambda: [0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 1.0],
         description="Bandwidths of the precision/recall curve (with annotations).",

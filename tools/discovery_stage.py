@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import json
 import time
+import warnings
 from collections.abc import Callable
 from pathlib import Path
 
@@ -25,13 +26,16 @@ import numpy as np
 
 from discovery.evaluation import discovery_scores
 from discovery.meanshift import MeanShift, drop_small
+from discovery.places import split_by_place
 from mapping import imageio
 from mapping.errors import InputError
+from mapping.geometry import transform_points
+from perception.association import BoxPoints, DepthView
 from perception.frcnn import device_of
 from perception.table import EMBEDDINGS, NO_ANNOTATIONS, PROPOSALS, ProposalTable
 from tools.config import DiscoveryConfig, SsodConfig
 from tools.figures import png_bytes, pyplot
-from tools.perception_stage import object_like
+from tools.perception_stage import object_like, run_poses
 from tools.runs import merge_metrics, run_sequence, write_config
 
 Progress = Callable[..., None]
@@ -57,7 +61,8 @@ def discover(
         if cfg.objects_only
         else np.ones(len(table), bool)
     )
-    labels = cluster_labels(vectors, bandwidth, cfg, chosen)
+    centres = proposal_places(run, seq, table, cfg, progress)
+    labels = cluster_labels(vectors, bandwidth, cfg, chosen, centres)
     seconds = time.perf_counter() - started
     imageio.atomic_write_text(run / CLUSTERS, clusters_json(table, seq, labels, bandwidth, cfg))
     montage = cluster_montage(seq, table, labels, cfg)
@@ -66,6 +71,7 @@ def discover(
     metrics = {
         "bandwidth": bandwidth,
         "objects_only": cfg.objects_only,
+        "place_radius_m": cfg.place_radius_m if centres is not None else 0.0,
         "clusters": int(labels.max() + 1) if len(labels) else 0,
         "clustered": int((labels >= 0).sum()),
         "proposals": len(table),
@@ -82,7 +88,7 @@ def discover(
         )
         sweep = []
         for n, b in enumerate(cfg.sweep):
-            swept = cluster_labels(vectors, b, cfg, chosen) if b != bandwidth else labels
+            swept = cluster_labels(vectors, b, cfg, chosen, centres) if b != bandwidth else labels
             if progress:
                 progress("bandwidth sweep", n + 1, len(cfg.sweep))
             s = discovery_scores(swept[annotated], gt, cfg.min_members)
@@ -138,17 +144,50 @@ def read_cluster_labels(path: Path, proposals: int) -> np.ndarray:
 
 
 def cluster_labels(
-    vectors: np.ndarray, bandwidth: float, cfg: DiscoveryConfig, chosen: np.ndarray | None = None
+    vectors: np.ndarray,
+    bandwidth: float,
+    cfg: DiscoveryConfig,
+    chosen: np.ndarray | None = None,
+    centres_m: np.ndarray | None = None,
 ) -> np.ndarray:
-    """(N,) cluster of each embedding (of the ``chosen`` ones; the rest -1), clusters under
-    ``min_members`` dropped (-1)."""
+    """(N,) cluster of each embedding (of the ``chosen`` ones; the rest -1), split by the
+    places ``centres_m`` (N, 3) when given, clusters under ``min_members`` dropped (-1)."""
     labels = np.full(len(vectors), -1, np.int64)
     chosen = np.ones(len(vectors), bool) if chosen is None else chosen
     if not chosen.any():
         return labels
     shift = MeanShift(bandwidth, chunk=cfg.chunk, device=device_of(cfg.device))
     labels[chosen] = shift.fit(vectors[chosen]).labels
+    if centres_m is not None:
+        labels = split_by_place(labels, centres_m, cfg.place_radius_m)
     return drop_small(labels, cfg.min_members)
+
+
+def proposal_places(
+    run: Path, seq, table: ProposalTable, cfg: DiscoveryConfig, progress: Progress | None = None
+) -> np.ndarray | None:
+    """(N, 3) map-frame centre of each proposal's foreground depth (m; NaN where its frame has
+    no pose or its box no depth), or None where places are off or the run has no poses."""
+    if cfg.place_radius_m == 0:
+        return None
+    try:
+        _, poses = run_poses(run, seq, "run")
+    except InputError as err:
+        warnings.warn(f"{err}: clusters are split by appearance alone", stacklevel=2)
+        return None
+    centres = np.full((len(table), 3), np.nan)
+    frames = np.unique(table.frame)
+    for n, f in enumerate(frames):
+        T = poses[f]
+        if T is not None:
+            frame = seq.frame(int(f))
+            view = DepthView.of(frame.depth_m, frame.intrinsics, T, cfg.place_depth_width)
+            ids = table.ids_of(int(f))
+            inside = BoxPoints(view, table.boxes_xyxy_px[ids], cfg.place_foreground_m)
+            centres[ids] = transform_points(T, inside.centres_m())
+        if progress:
+            progress("places", n + 1, len(frames))
+    return centres
 
 
 def clusters_json(table: ProposalTable, seq, labels: np.ndarray, bandwidth: float, cfg) -> str:

@@ -17,6 +17,10 @@ Methods: ``ssod_dist`` (k labelled boxes per instance, nearest labelled embeddin
 boxes), and ``ssod_cluster`` (named clusters of the training run: a classifier head over
 embeddings, or with ``fewshot.cluster_detector: frcnn`` Faster R-CNN fine-tuned on their boxes).
 mAP is AP at IoU 0.5 per instance (pycocotools), averaged over instances, then over the draws.
+Beside each method's mAP over every evaluated instance, ``ssod_cluster`` and ``ssod_dist`` give
+it over the discoverable ones (``map50_discoverable``; ``ssod_cluster.discoverable`` counts
+them): those with at least ``discovery.min_members`` proposals in the training scan, the only
+ones a kept cluster can hold, so the only ones naming clusters can teach.
 """
 
 from __future__ import annotations
@@ -209,8 +213,12 @@ def fewshot(
         save_detector(out / "detector_cluster.pt", model, saved, config, classifier,
                       {**instances, **cluster["extra_names"]})  # fmt: skip
     categories = {i: c for i, (_, c) in instances.items()}
+    reachable = discoverable(train_table, instances, config.discovery.min_members)
     summary = {
-        "ssod_dist": _summary(per_draw["ssod_dist"], categories),
+        "ssod_dist": {
+            **_summary(per_draw["ssod_dist"], categories),
+            "map50_discoverable": _mean_over(per_draw["ssod_dist"], reachable),
+        },
         "baseline": {
             "supervised": _summary(per_draw["supervised"], categories),
             "untrained": _summary(per_draw["untrained"], categories),
@@ -228,6 +236,10 @@ def fewshot(
             "labels": cluster["source"],
             "training_boxes": int(named.sum()),
             "detector": cfg.cluster_detector,
+            "discoverable": len(reachable),
+            "map50_discoverable": (
+                coco.mean_ap({i: cluster["ap"][i] for i in reachable}) if "ap" in cluster else None
+            ),
         },
         "fewshot": {
             "train_run": str(train_run),
@@ -371,6 +383,23 @@ def _summary(per_draw: dict[int, list[dict]], categories: dict[int, str]) -> dic
             for k, draws in sorted(per_draw.items())
         },
     }  # fmt: skip
+
+
+def discoverable(table: ProposalTable, instances, least: int) -> list[int]:
+    """The evaluated ``instances`` a kept cluster of the training scan could hold: those with at
+    least ``least`` (discovery.min_members) proposals on them in ``table``. Naming clusters can
+    teach no other instance."""
+    ids, counts = np.unique(table.gt_instance[table.gt_instance > 0], return_counts=True)
+    many = {int(i) for i, n in zip(ids, counts) if n >= least}
+    return sorted(i for i in instances if i in many)
+
+
+def _mean_over(per_draw: dict[int, list[dict]], wanted: list[int]) -> dict:
+    """Mean over draws of the mAP over the ``wanted`` instances only, at each k."""
+    return {
+        f"k{k}": _mean([coco.mean_ap({i: d[i] for i in wanted}) for d in draws])
+        for k, draws in sorted(per_draw.items())
+    }
 
 
 def _by_category(ap: dict[int, float | None], categories: dict[int, str]) -> dict:

@@ -44,6 +44,7 @@ HEADLINE = (
     ("discovery clusters", "train", "discovery.clusters"),
     ("SSOD-Cluster mAP@0.5", "test", "ssod_cluster.map50"),
     ("SSOD-Cluster labels spent", "test", "ssod_cluster.labels_spent"),
+    ("SSOD-Cluster mAP@0.5, discoverable instances", "test", "ssod_cluster.map50_discoverable"),
     ("objects", "train", "objects.count"),
     ("instances seen in >= 8 frames", "train", "objects.instances_seen8"),
     ("of those found", "train", "objects.instances_found"),

@@ -162,3 +162,30 @@ def test_candidate_cameras_are_those_every_pair_checked_finds():
     assert len(got) == n and sum(map(len, want)) > n
     assert all(np.array_equal(g, w) for g, w in zip(got, want))
     assert 7 in got[3]
+
+
+def test_box_centres_lie_on_their_objects_from_any_viewpoint():
+    # Each object's place, seen from two poses, lies inside its box and the two agree.
+    from mapping.geometry import transform_points
+    from tests.perception.scene import OBJECTS
+
+    places = {}
+    for n, T in enumerate([pose(0.0, 0.0, 0.0), pose(0.4, 0.3, -10.0)]):
+        frame, _ = render(T, n)
+        view = DepthView.of(frame.depth_m, frame.intrinsics, T, 160)
+        boxes = np.array([b.box_xyxy_px for b in frame.boxes], np.float32)
+        centres = transform_points(T, BoxPoints(view, boxes, 0.15).centres_m())
+        for b, c in zip(frame.boxes, centres):
+            places.setdefault(b.instance_id, []).append(c)
+    for instance, corner, size in OBJECTS:
+        a, b = places[instance]
+        assert np.all(a >= np.array(corner) - 0.02) and np.all(a <= np.add(corner, size) + 0.02)
+        assert np.linalg.norm(a - b) < 0.1
+
+
+def test_a_box_without_depth_has_no_centre():
+    view = _flat_view(0.0)
+    empty = DepthView(np.zeros((200, 200), np.float32), FLAT, 1.0, view.T_world_cam)
+    boxes = np.array([[80, 80, 120, 120]], np.float32)
+    assert np.isnan(BoxPoints(empty, boxes, 0.15).centres_m()).all()
+    np.testing.assert_allclose(BoxPoints(view, boxes, 0.15).centres_m()[0, 2], 2.0)

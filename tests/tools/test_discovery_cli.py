@@ -70,6 +70,24 @@ def test_fewshot_writes_coco_files_detectors_and_every_metric(discovered):
     c = m["ssod_cluster"]
     assert c["labels"] == "oracle" and c["labels_spent"] >= c["named"] >= 1
     assert 0.0 <= c["map50"] <= 1.0
+    assert 1 <= c["discoverable"] <= m["fewshot"]["instances"]
+    assert 0.0 <= c["map50_discoverable"] <= 1.0
+    assert set(m["ssod_dist"]["map50_discoverable"]) == {"k1", "k2"}
+
+
+def test_discoverable_instances_have_enough_proposals_in_the_training_scan():
+    from perception.table import ProposalTable
+    from tools.fewshot_stage import discoverable
+
+    gt = np.array([3] * 8 + [5] * 7 + [0] * 4 + [9] * 8)
+    table = ProposalTable(
+        frame=np.zeros(len(gt), np.int64), name=np.array(["f"] * len(gt)),
+        boxes_xyxy_px=np.zeros((len(gt), 4), np.float32), score=np.ones(len(gt), np.float32),
+        gt_instance=gt, frames=1,
+    )  # fmt: skip
+    instances = {3: ("a", "can"), 5: ("b", "box"), 7: ("c", "box")}
+    assert discoverable(table, instances, 8) == [3]  # 9 has enough but is not evaluated
+    assert discoverable(table, instances, 7) == [3, 5]
 
 
 def test_detect_applies_a_detector_to_a_sequence(ssod, discovered, perception_world, tmp_path):
@@ -229,3 +247,40 @@ def test_scans_without_a_shared_instance_are_refused_by_fewshot_and_left_unscore
     m = json.loads((test_run / "metrics.json").read_text())
     assert m["fewshot"]["instances"] == 0 and "ssod_dist" not in m
     assert json.loads((test_run / "fewshot" / "coco_gt.json").read_text())["annotations"] == []
+
+
+def test_look_alikes_standing_apart_are_discovered_as_separate_objects(discovered, tmp_path):
+    # Every proposal given one embedding: appearance alone makes one cluster; the places part
+    # it into the single-linkage components of the proposals' 3D centres.
+    from discovery.places import split_by_place
+    from perception.table import ProposalTable
+    from tools.discovery_stage import discover, proposal_places, read_cluster_labels
+    from tools.runs import run_sequence
+
+    root, _, _ = discovered
+    run = tmp_path / "g1"
+    shutil.copytree(root / "g1", run)
+    vectors = np.load(run / "embeddings.npy")
+    np.save(run / "embeddings.npy", np.tile(vectors[:1], (len(vectors), 1)))
+    config = _with_discovery(tmp_path, place_radius_m=0.1, bandwidth=0.5)
+    seq = run_sequence(run, config)
+    table = ProposalTable.read(run / "proposals.csv", len(seq))
+    places = proposal_places(run, seq, table, config.discovery)
+    expected = split_by_place(np.zeros(len(table), int), places, 0.1)
+    assert discover(run, config)["clusters"] > 1
+    found = read_cluster_labels(run / "clusters.json", len(table))
+    for c in range(found.max() + 1):  # each cluster is one whole place
+        assert len(np.unique(expected[found == c])) == 1
+        assert (found[expected == expected[found == c][0]] == c).all()
+    appearance_only = _with_discovery(tmp_path, place_radius_m=0, bandwidth=0.5)
+    assert discover(run, appearance_only)["clusters"] == 1
+
+
+def _with_discovery(folder, **fields):
+    from tools.config import load_config
+
+    document = yaml.safe_load(QUICK)
+    document["discovery"].update(fields)
+    path = folder / "discovery.yaml"
+    path.write_text(yaml.safe_dump(document))
+    return load_config(path)
