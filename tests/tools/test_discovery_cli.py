@@ -284,3 +284,16 @@ def _with_discovery(folder, **fields):
     path = folder / "discovery.yaml"
     path.write_text(yaml.safe_dump(document))
     return load_config(path)
+
+
+def test_a_run_without_poses_is_clustered_by_appearance_alone_with_a_warning(tmp_path):
+    from types import SimpleNamespace
+
+    from tools.config import DiscoveryConfig
+    from tools.discovery_stage import proposal_places
+
+    unposed = SimpleNamespace(has_poses=False, path=tmp_path / "seq")
+    with pytest.warns(UserWarning, match="no poses.*appearance alone"):
+        assert proposal_places(tmp_path, unposed, None, DiscoveryConfig()) is None
+    off = DiscoveryConfig(place_radius_m=0)
+    assert proposal_places(tmp_path, unposed, None, off) is None  # no poses asked for
