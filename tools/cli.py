@@ -174,7 +174,6 @@ def _progress_ticker():
     """
     bar = _progress()
     tasks: dict[str, int] = {}
-    totals: dict[str, int] = {}
 
     def tick(task: str, done: int, total: int, note: str = "") -> None:
         if not tasks:
@@ -184,9 +183,9 @@ def _progress_ticker():
         # The pipeline opens a stage's bar at 0/1 and closes it at 1/1; a stage that counted
         # its own work (frames, steps) in between keeps its count, and its last note.
         finished = done >= total
-        if finished and totals.get(task, 0) > total:
-            done = total = totals[task]
-        totals[task] = total
+        counted = next(t.total for t in bar.tasks if t.id == tasks[task])
+        if finished and counted > total:
+            done = total = int(counted)
         fields = {"note": note} if note or not finished else {}
         bar.update(tasks[task], completed=done, total=total, **fields)
 

@@ -30,12 +30,11 @@ from discovery.places import split_by_place
 from mapping import imageio
 from mapping.errors import InputError
 from mapping.geometry import transform_points
-from perception.association import BoxPoints, DepthView
 from perception.frcnn import device_of
 from perception.table import EMBEDDINGS, NO_ANNOTATIONS, PROPOSALS, ProposalTable
 from tools.config import DiscoveryConfig, SsodConfig
 from tools.figures import png_bytes, pyplot
-from tools.perception_stage import object_like, run_poses
+from tools.perception_stage import object_like, posed_box_points, run_poses
 from tools.runs import merge_metrics, run_sequence, write_config
 
 Progress = Callable[..., None]
@@ -176,17 +175,11 @@ def proposal_places(
         warnings.warn(f"{err}: clusters are split by appearance alone", stacklevel=2)
         return None
     centres = np.full((len(table), 3), np.nan)
-    frames = np.unique(table.frame)
-    for n, f in enumerate(frames):
-        T = poses[f]
-        if T is not None:
-            frame = seq.frame(int(f))
-            view = DepthView.of(frame.depth_m, frame.intrinsics, T, cfg.place_depth_width)
-            ids = table.ids_of(int(f))
-            inside = BoxPoints(view, table.boxes_xyxy_px[ids], cfg.place_foreground_m)
-            centres[ids] = transform_points(T, inside.centres_m())
-        if progress:
-            progress("places", n + 1, len(frames))
+    every = np.ones(len(table), bool)
+    found = posed_box_points(seq, table, every, poses, cfg.place_depth_width,
+                             cfg.place_foreground_m, progress, "places")  # fmt: skip
+    for _, T, ids, inside in found:
+        centres[ids] = transform_points(T, inside.centres_m())
     return centres
 
 

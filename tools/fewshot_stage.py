@@ -217,7 +217,7 @@ def fewshot(
     summary = {
         "ssod_dist": {
             **_summary(per_draw["ssod_dist"], categories),
-            "map50_discoverable": _mean_over(per_draw["ssod_dist"], reachable),
+            "map50_discoverable": _map_by_k(per_draw["ssod_dist"], reachable),
         },
         "baseline": {
             "supervised": _summary(per_draw["supervised"], categories),
@@ -375,8 +375,7 @@ def named_from_file(path: Path, seq: Sequence) -> tuple[dict[int, int], int, dic
 def _summary(per_draw: dict[int, list[dict]], categories: dict[int, str]) -> dict:
     """Mean over draws of the mAP at each k, and of each category's mean AP."""
     return {
-        "map50": {f"k{k}": float(np.mean([coco.mean_ap(d) for d in draws]))
-                  for k, draws in sorted(per_draw.items())},
+        "map50": _map_by_k(per_draw),
         "per_category": {
             f"k{k}": {c: _mean([_by_category(d, categories).get(c) for d in draws])
                       for c in CATEGORIES}
@@ -394,12 +393,13 @@ def discoverable(table: ProposalTable, instances, least: int) -> list[int]:
     return sorted(i for i in instances if i in many)
 
 
-def _mean_over(per_draw: dict[int, list[dict]], wanted: list[int]) -> dict:
-    """Mean over draws of the mAP over the ``wanted`` instances only, at each k."""
+def _map_by_k(per_draw: dict[int, list[dict]], wanted: list[int] | None = None) -> dict:
+    """Mean over draws of the mAP (over the ``wanted`` instances only, when given), at each k."""
     return {
-        f"k{k}": _mean([coco.mean_ap({i: d[i] for i in wanted}) for d in draws])
+        f"k{k}": _mean([coco.mean_ap(d if wanted is None else {i: d[i] for i in wanted})
+                        for d in draws])
         for k, draws in sorted(per_draw.items())
-    }
+    }  # fmt: skip
 
 
 def _by_category(ap: dict[int, float | None], categories: dict[int, str]) -> dict:

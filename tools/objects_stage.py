@@ -37,12 +37,11 @@ from mapping.annotations import read_instance_boxes
 from mapping.errors import InputError
 from mapping.geometry import transform_points
 from mapping.sequence import Sequence
-from perception.association import BoxPoints, DepthView
 from perception.table import EMBEDDINGS, PROPOSALS, ProposalTable
 from tools.config import ObjectMapConfig, SsodConfig
 from tools.discovery_stage import CLUSTERS, read_cluster_labels, read_embeddings
 from tools.labelling import LABELS, read_labels
-from tools.perception_stage import run_poses
+from tools.perception_stage import posed_box_points, run_poses
 from tools.runs import merge_metrics, run_sequence, write_config
 
 Progress = Callable[..., None]
@@ -195,16 +194,9 @@ def cluster_points(seq: Sequence, table, cluster, vectors, poses, cfg, progress=
         centre = vectors[ids].mean(axis=0)
         typical[int(ids[np.argmin(np.linalg.norm(vectors[ids] - centre, axis=1))])] = c
     crops = {}
-    frames = np.unique(table.frame[clustered])
-    for n, f in enumerate(frames):
-        T = poses[f]
-        ids = table.ids_of(int(f))
-        ids = ids[cluster[ids] >= 0]
-        if T is None or not len(ids):
-            continue
-        frame = seq.frame(int(f))
-        view = DepthView.of(frame.depth_m, frame.intrinsics, T, cfg.depth_width)
-        inside = BoxPoints(view, table.boxes_xyxy_px[ids], cfg.foreground_m)
+    found = posed_box_points(seq, table, cluster >= 0, poses, cfg.depth_width, cfg.foreground_m,
+                             progress, "object points")  # fmt: skip
+    for frame, T, ids, inside in found:
         for k, i in enumerate(ids):
             pts = inside.points[inside.index[inside.starts[k] : inside.starts[k + 1]]]
             if len(pts):
@@ -215,8 +207,6 @@ def cluster_points(seq: Sequence, table, cluster, vectors, poses, cfg, progress=
                 ok, png = cv2.imencode(".png", np.ascontiguousarray(patch[:, :, ::-1]))
                 if ok:
                     crops[typical[int(i)]] = png.tobytes()
-        if progress:
-            progress("object points", n + 1, len(frames))
     return raw, crops
 
 

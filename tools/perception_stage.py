@@ -27,6 +27,7 @@ from mapping.sequence import Sequence
 from mapping.trajectory import read_tum_trajectory
 from perception.association import (
     AssociationRule,
+    BoxPoints,
     DepthView,
     Pairs,
     associate,
@@ -247,6 +248,26 @@ def depth_views(seq: Sequence, poses, width: int, progress: Progress | None = No
         if progress:
             progress("depth", i + 1, len(seq))
     return views
+
+
+def posed_box_points(
+    seq: Sequence, table: ProposalTable, wanted: np.ndarray, poses, width: int,
+    foreground_m: float, progress: Progress | None = None, task: str = "box points",
+):  # fmt: skip
+    """For each posed frame holding a ``wanted`` (N,) proposal, one frame read: (the frame, its
+    T_world_cam, those proposals' ids, their ``BoxPoints`` at ``width`` px within
+    ``foreground_m``); ``progress(task, n, frames)`` after each frame."""
+    frames = np.unique(table.frame[wanted])
+    for n, f in enumerate(frames):
+        T = poses[f]
+        if T is not None:
+            ids = table.ids_of(int(f))
+            ids = ids[wanted[ids]]
+            frame = seq.frame(int(f))
+            view = DepthView.of(frame.depth_m, frame.intrinsics, T, width)
+            yield frame, T, ids, BoxPoints(view, table.boxes_xyxy_px[ids], foreground_m)
+        if progress:
+            progress(task, n + 1, len(frames))
 
 
 def candidate_pairs(views, cfg: PerceptionConfig) -> np.ndarray:
