@@ -105,6 +105,9 @@ class BoxPoints:
             members.append(inside)
         self.index = np.concatenate(members) if members else np.zeros(0, np.int64)
         self.starts = np.cumsum([0] + [len(m) for m in members])
+        # The points some box holds, and ``index`` into them: projecting a frame's boxes into
+        # each of its partners moves these alone, not the whole frame.
+        self.used, self.local = np.unique(self.index, return_inverse=True)
         # (n,) mean depth of each box's points (m), NaN for a box without any.
         self.depth_m = np.array([z[m].mean() if len(m) else np.nan for m in members])
 
@@ -143,7 +146,7 @@ def projected_boxes(
     exists = np.zeros(n, dtype=bool)
     if n == 0 or len(points.index) == 0:
         return boxes, exists, np.full(n, np.nan)
-    cam = transform_points(inverse(view_l.T_world_cam) @ T_k, points.points)
+    cam = transform_points(inverse(view_l.T_world_cam) @ T_k, points.points[points.used])
     K = view_l.intrinsics.K
     z = cam[:, 2]
     ahead = z > 1e-6
@@ -164,15 +167,17 @@ def projected_boxes(
     # downscaled pixel, s full-size pixels wide, so the box reaches half of one past its centre.
     u_full = (u + 0.5) * s
     v_full = (v + 0.5) * s
-    gathered = points.index
+    gathered = points.local
     ok = keep[gathered]
-    box_of = np.repeat(np.arange(n), np.diff(points.starts))
-    counts = np.bincount(box_of, minlength=n)
+    counts = np.diff(points.starts)
+    box_of = np.repeat(np.arange(n), counts)
     kept = np.bincount(box_of, weights=ok, minlength=n)
     exists = (kept > 0) & (kept >= min_visible * np.maximum(counts, 1))
     with np.errstate(invalid="ignore", divide="ignore"):
         depth = np.bincount(box_of, weights=np.where(ok, z[gathered], 0.0), minlength=n) / kept
     big = np.inf
+    holding = counts > 0
+    firsts = points.starts[:-1][holding]
     for col, values, reduce in (
         (0, u_full, np.minimum),
         (1, v_full, np.minimum),
@@ -182,7 +187,7 @@ def projected_boxes(
         fill = big if reduce is np.minimum else -big
         picked = np.where(ok, values[gathered], fill)
         out = np.full(n, fill)
-        reduce.at(out, box_of, picked)
+        out[holding] = reduce.reduceat(picked, firsts)
         boxes[:, col] = out + (-0.5 * s if reduce is np.minimum else 0.5 * s)
     W, H = view_l.intrinsics.width * s, view_l.intrinsics.height * s
     boxes[:, 0::2] = np.clip(boxes[:, 0::2], 0, W)

@@ -63,7 +63,8 @@ class CropBank:
                 mean = rgb.mean(dim=(1, 2, 3), keepdim=True)
                 parts[0] = ((rgb - mean) * gain + mean + bias).clamp(0, 1)
             flip = torch.from_numpy(rng.random(n) < 0.5)
-            parts = [torch.where(flip[:, None, None, None], p.flip(3), p) for p in parts]
+            for p in parts:
+                p[flip] = p[flip].flip(3)
         parts[0] = (parts[0] - MEAN) / STD
         return torch.cat(parts, dim=1).contiguous()
 

@@ -63,6 +63,7 @@ class TripletSampler:
             self._partners[int(fa)].add(int(fb))
             self._partners[int(fb)].add(int(fa))
         self._apart: dict[int, np.ndarray] = {}
+        self._negatives: dict[int, np.ndarray] = {}
         self.locations = np.array(
             sorted(f for f in self._pairs_of if self._has_negatives(f)), np.int64
         )
@@ -71,9 +72,11 @@ class TripletSampler:
 
     def negatives_of(self, proposal: int) -> np.ndarray:
         """Proposal ids of the same frame whose boxes do not overlap ``proposal``'s at all."""
-        frame = int(self.table.frame[proposal])
-        apart = self._apart_matrix(frame)
-        return self.first_id[frame] + np.flatnonzero(apart[proposal - self.first_id[frame]])
+        if proposal not in self._negatives:
+            frame = int(self.table.frame[proposal])
+            apart = self._apart_matrix(frame)[proposal - self.first_id[frame]]
+            self._negatives[proposal] = self.first_id[frame] + np.flatnonzero(apart)
+        return self._negatives[proposal]
 
     def sample(self, rng: np.random.Generator) -> Triplets:
         anchors, positives, negatives, frames = [], [], [], set()

@@ -189,3 +189,15 @@ def test_a_box_without_depth_has_no_centre():
     boxes = np.array([[80, 80, 120, 120]], np.float32)
     assert np.isnan(BoxPoints(empty, boxes, 0.15).centres_m()).all()
     np.testing.assert_allclose(BoxPoints(view, boxes, 0.15).centres_m()[0, 2], 2.0)
+
+
+def test_projected_boxes_of_boxes_with_and_without_points():
+    # Frame l 0.5 m to the right of k, both facing the same 2 m wall: k's points move 25 px
+    # left in l; a box beyond the image holds no points and is not projected.
+    view_k, view_l = _flat_view(0.0), _flat_view(0.5)
+    boxes = np.array([[80, 80, 120, 120], [300, 300, 340, 340], [40, 60, 100, 90]], np.float32)
+    points = BoxPoints(view_k, boxes, None)
+    projected, exists, depth = projected_boxes(points, view_k.T_world_cam, view_l)
+    assert exists.tolist() == [True, False, True]
+    np.testing.assert_allclose(projected[[0, 2]], boxes[[0, 2]] - [25, 0, 25, 0], atol=1e-6)
+    np.testing.assert_allclose(depth[[0, 2]], 2.0)
