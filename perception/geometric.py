@@ -14,7 +14,7 @@ import numpy as np
 
 from mapping.camera import downscaled_depth
 from mapping.frame import Frame
-from mapping.geometry import backproject
+from mapping.geometry import backproject, min_box_size_px
 from mapping.threads import open3d_threads
 from perception.proposals import Proposals, finished
 
@@ -33,6 +33,7 @@ class GeometricProposals:
         plane_min_extent_m: float = 0.5,
         max_planes: int = 6,
         ransac_iterations: int = 60,
+        ransac_points: int = 2000,
         jump_ratios: tuple[float, ...] = (0.01, 0.03),
         crease_deg: float | None = 40.0,
         merge_px: int = 0,
@@ -48,6 +49,7 @@ class GeometricProposals:
         self.plane_min_extent_m = plane_min_extent_m
         self.max_planes = max_planes
         self.ransac_iterations = ransac_iterations
+        self.ransac_points = ransac_points
         self.jump_ratios = tuple(jump_ratios)
         self.crease_deg = crease_deg
         self.merge_px = merge_px
@@ -75,9 +77,10 @@ class GeometricProposals:
                     grown = cv2.dilate((rest & ~cut).astype(np.uint8), kernel) > 0
                     masks.append((grown & rest, 0.9))
         scale = frame.intrinsics.width / small.width
+        least = min_box_size_px(frame.intrinsics.width, frame.intrinsics.height)
         boxes, scores = [], []
         for mask, weight in masks:
-            b, s = segment_boxes(mask, depth, frame.depth_m, scale, self.min_segment_px)
+            b, s = segment_boxes(mask, depth, frame.depth_m, scale, self.min_segment_px, least)
             boxes.append(b)
             scores.append(weight * s)
         return finished(
@@ -99,26 +102,39 @@ class GeometricProposals:
         if len(flat) < 3:
             return mask.reshape(h, w)
         o3d.utility.random.seed(self.seed)
-        cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points.reshape(-1, 3)[flat]))
+        cloud = points.reshape(-1, 3)[flat]
         remaining = np.arange(len(flat))
         least = max(3, int(self.plane_min_share * len(flat)))
         for _ in range(self.max_planes):
             if len(remaining) < least:
                 break
-            part = cloud.select_by_index(remaining)
-            # Threads would draw RANSAC's samples from the seeded generator in any order.
-            with open3d_threads(1):
-                _, inliers = part.segment_plane(
-                    self.plane_distance_m, 3, self.ransac_iterations, probability=0.9999
-                )
-            inliers = np.asarray(inliers, dtype=np.int64)
+            normal, offset = self.plane_of(cloud[remaining])
+            distance = np.abs(cloud[remaining] @ normal + offset)
+            inliers = np.flatnonzero(distance <= self.plane_distance_m)
             if len(inliers) < least:
                 break
             chosen = remaining[inliers]
-            if minor_extent_m(np.asarray(cloud.points)[chosen]) >= self.plane_min_extent_m:
+            if minor_extent_m(cloud[chosen]) >= self.plane_min_extent_m:
                 mask[flat[chosen]] = True
             remaining = np.delete(remaining, inliers)
         return mask.reshape(h, w)
+
+    def plane_of(self, points: np.ndarray) -> tuple[np.ndarray, float]:
+        """(unit normal (3,), offset) of the dominant plane of ``points`` (N,3), by Open3D's
+        RANSAC on an even sample of at most ``ransac_points`` of them: a plane large enough to
+        be structure holds thousands of points, so the sample finds it as the whole set would."""
+        import open3d as o3d
+
+        sample = points[:: max(1, -(-len(points) // self.ransac_points))]
+        cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(sample))
+        # Threads would draw RANSAC's samples from the seeded generator in any order.
+        with open3d_threads(1):
+            model, _ = cloud.segment_plane(
+                self.plane_distance_m, 3, self.ransac_iterations, probability=0.9999
+            )
+        model = np.asarray(model, np.float64)
+        scale = max(float(np.linalg.norm(model[:3])), 1e-12)
+        return model[:3] / scale, float(model[3]) / scale
 
 
 def minor_extent_m(points: np.ndarray) -> float:
@@ -176,7 +192,12 @@ def normal_edges(points: np.ndarray, valid: np.ndarray, angle_deg: float) -> np.
 
 
 def segment_boxes(
-    mask: np.ndarray, depth_m: np.ndarray, full_depth_m: np.ndarray, scale: float, min_px: int
+    mask: np.ndarray,
+    depth_m: np.ndarray,
+    full_depth_m: np.ndarray,
+    scale: float,
+    min_px: int,
+    least_wh_px: tuple[float, float] = (0.0, 0.0),
 ) -> tuple[np.ndarray, np.ndarray]:
     """Full-resolution boxes (N,4, pixel edges) and scores of the connected components of the
     downscaled ``mask``.
@@ -185,6 +206,8 @@ def segment_boxes(
     to ``scale`` pixels, enough to lose a thin object to the size filter): the full-resolution
     pixels near the segment whose depth lies in the segment's depth range. The score is the
     share of its box a segment fills: compact blobs (objects) over thin, sprawling ones.
+    Segments whose window is narrower or shorter than ``least_wh_px`` (the size filter's
+    least box) are skipped: a refined box never leaves its window.
     """
     count, labels, stats, _ = cv2.connectedComponentsWithStats(
         mask.astype(np.uint8), connectivity=4
@@ -200,10 +223,12 @@ def segment_boxes(
         # A window one downscaled pixel wider than the segment on each side.
         xs0, ys0 = max(0, x - 1), max(0, y - 1)
         xs1, ys1 = min(w_small, x + w + 1), min(h_small, y + h + 1)
-        segment = labels[ys0:ys1, xs0:xs1] == label
-        near, far = np.percentile(depth_m[ys0:ys1, xs0:xs1][segment], (2, 98))
         x0, y0 = int(round(xs0 * scale)), int(round(ys0 * scale))
         x1, y1 = min(w_full, int(round(xs1 * scale))), min(h_full, int(round(ys1 * scale)))
+        if x1 - x0 < least_wh_px[0] or y1 - y0 < least_wh_px[1]:
+            continue
+        segment = labels[ys0:ys1, xs0:xs1] == label
+        near, far = np.percentile(depth_m[ys0:ys1, xs0:xs1][segment], (2, 98))
         support = cv2.resize(
             cv2.dilate(segment.astype(np.uint8), kernel),
             (x1 - x0, y1 - y0),

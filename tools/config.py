@@ -278,6 +278,9 @@ class GeometricConfig(Section):
     )
     max_planes: int = Field(6, ge=0, description="Planes tried per frame.")
     ransac_iterations: int = Field(60, ge=1, description="RANSAC iterations per plane.")
+    ransac_points: int = Field(
+        2000, ge=3, description="RANSAC runs on an even sample of at most this many points."
+    )
     jump_ratios: list[float] = Field(
         default_factory=lambda: [0.01, 0.03],
         description="Depth jumps (share of depth) that cut segments; one scale each.",
@@ -598,6 +601,19 @@ class ObjectMapConfig(Section):
     )
     moved_position_weight: float = Field(
         0.25, ge=0, description="ssod moved: weight of position (per metre, up to 1 m) in matching."
+    )
+    moved_place_share: float = Field(
+        0.5,
+        ge=0,
+        le=1,
+        description="ssod moved: an object whose points scan B's depth still meets in this share"
+        " of their views stayed, whatever matching said (0 = matching alone).",
+    )
+    moved_place_least: int = Field(
+        50, ge=1, description="ssod moved: least point-views of that check to decide on."
+    )
+    moved_place_tolerance_m: float = Field(
+        0.04, gt=0, description="ssod moved: depth within this (plus 2 % of it) meets a point (m)."
     )
 
 

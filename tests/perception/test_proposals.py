@@ -1,7 +1,9 @@
 import numpy as np
 
+from mapping.camera import downscaled_depth
 from mapping.frame import BoxAnnotation
-from perception.geometric import GeometricProposals, depth_edges
+from mapping.geometry import backproject
+from perception.geometric import GeometricProposals, depth_edges, segment_boxes
 from perception.proposals import GtProposals, finished, large_enough, nms_keep
 from tests.perception.scene import pose, render
 
@@ -60,3 +62,28 @@ def test_depth_edges_mark_only_the_far_side():
     depth[:, 3:] = 2.0
     edges = depth_edges(depth, 0.05)
     assert edges[:, 3].all() and not edges[:, 2].any()
+
+
+def test_structure_from_a_sample_of_the_points_is_the_floor_and_wall():
+    # RANSAC on 300 of the frame's points still takes the whole floor and wall, and of the
+    # objects only the rows within the inlier distance of the floor.
+    frame, instance = render(pose(0.0, 0.0, 0.0))
+    source = GeometricProposals(width=160, ransac_points=300)
+    depth, small = downscaled_depth(frame.depth_m, frame.intrinsics, 160)
+    valid = depth > 0
+    structure = source.structure(backproject(depth, small.K), valid)
+    on_object = instance[1::2, 1::2] > 0
+    assert structure[on_object].mean() < 0.1
+    assert structure[valid & ~on_object].mean() > 0.99
+
+
+def test_segments_too_small_for_the_size_filter_are_skipped():
+    mask = np.zeros((60, 80), bool)
+    mask[5:9, 5:9] = True  # 16 px wide at scale 4: under 640x480's 33 px
+    mask[20:32, 30:42] = True
+    depth = np.full(mask.shape, 2.0, np.float32)
+    full = np.full((240, 320), 2.0, np.float32)
+    every, _ = segment_boxes(mask, depth, full, 4.0, 6)
+    assert large_enough(every, 640, 480).tolist() == [False, True]
+    kept, _ = segment_boxes(mask, depth, full, 4.0, 6, (33.3, 33.3))
+    np.testing.assert_array_equal(kept, every[1:])
