@@ -6,13 +6,23 @@ position term that settles look-alikes; a pair counts only when its embeddings l
 ``max_embedding_distance``. A matched object is ``stayed`` when its centroid moved at most
 ``stay_radius_m``, else ``moved`` by that distance; an object of A without a partner is
 ``missing`` from B, one of B without a partner ``new``.
+
+Matching alone reads a look-alike elsewhere, or an object scan B did not discover, as a move.
+Scan B's depth settles it: an object of A whose points B's frames still see where they were
+(``place_evidence``) has stayed, whatever the match said (``stayed_in_place``), unless an
+object of B unlike it stands there now (``taken_places``, within the stay radius: homes
+swap objects between places).
 """
 
 from __future__ import annotations
 
+from collections.abc import Iterable
 from dataclasses import dataclass
 
 import numpy as np
+
+from mapping.geometry import project
+from perception.association import DepthView
 
 
 @dataclass(frozen=True)
@@ -61,6 +71,73 @@ def changes(
     taken = set(partner.values())
     out += [Change(None, j, "new", None) for j in range(nb) if j not in taken]
     return out
+
+
+def place_evidence(
+    points_m: np.ndarray,
+    views: Iterable[DepthView],
+    tolerance_m: float = 0.04,
+    tolerance_share: float = 0.02,
+) -> tuple[int, int]:
+    """(on, through): of the (N,3) ``points_m`` seen by ``views`` (``DepthView``s posed in the
+    points' frame), how many point-views meet a measured surface within ``tolerance_m`` plus
+    ``tolerance_share`` of the depth (something is still there), and how many see beyond the
+    point (its place is empty now). Points outside a view, or hidden behind a nearer surface,
+    count for neither."""
+    on = through = 0
+    for view in views:
+        if view.T_world_cam is None or not len(points_m):
+            continue
+        uv, z = project(view.intrinsics.K, view.T_world_cam, points_m)
+        u, v = np.round(np.nan_to_num(uv, nan=-1.0, posinf=-1.0, neginf=-1.0)).astype(np.int64).T
+        h, w = view.depth_m.shape
+        inside = (z > 0.1) & (u >= 0) & (u < w) & (v >= 0) & (v < h)
+        z = z[inside]
+        measured = view.depth_m[v[inside], u[inside]]
+        tolerance = tolerance_m + tolerance_share * z
+        valid = measured > 0
+        on += int(np.sum(valid & (np.abs(measured - z) <= tolerance)))
+        through += int(np.sum(valid & (measured > z + tolerance)))
+    return on, through
+
+
+def taken_places(
+    embeddings_a: np.ndarray,
+    centroids_a_m: np.ndarray,
+    embeddings_b: np.ndarray,
+    centroids_b_in_a_m: np.ndarray,
+    radius_m: float,
+    max_embedding_distance: float,
+) -> set[int]:
+    """Indices of A's objects with an object of B within ``radius_m`` of their centroid whose
+    embedding lies farther than ``max_embedding_distance`` from theirs: another object holds
+    the place, so depth found there says nothing of A's."""
+    if not len(embeddings_a) or not len(embeddings_b):
+        return set()
+    near = np.linalg.norm(centroids_a_m[:, None] - centroids_b_in_a_m[None], axis=2) <= radius_m
+    unlike = np.linalg.norm(embeddings_a[:, None] - embeddings_b[None], axis=2)
+    unlike = unlike > max_embedding_distance
+    return {int(i) for i in np.flatnonzero((near & unlike).any(axis=1))}
+
+
+def stayed_in_place(
+    found: list[Change], evidence: dict[int, tuple[int, int]], share: float, least: int
+) -> list[Change]:
+    """``found`` with each object of A that scan B still sees in its place (``evidence``: A's
+    index -> ``place_evidence``; at least ``least`` point-views, ``share`` of them on a
+    surface) marked ``stayed``; the B object it had been matched to becomes ``new``."""
+    kept: list[Change] = []
+    freed: list[int] = []
+    for c in found:
+        on, through = evidence.get(c.a, (0, 0)) if c.a is not None else (0, 0)
+        there = on + through >= least and on >= share * (on + through)
+        if c.a is not None and c.status in ("moved", "missing") and there:
+            kept.append(Change(c.a, None, "stayed", None))
+            if c.b is not None:
+                freed.append(c.b)
+        else:
+            kept.append(c)
+    return kept + [Change(None, j, "new", None) for j in freed]
 
 
 def moved_scores(reported: dict[int, str], truly_moved: set[int], present: set[int]) -> dict:

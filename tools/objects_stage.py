@@ -23,7 +23,13 @@ from pathlib import Path
 import numpy as np
 
 from discovery.evaluation import discovery_scores
-from discovery.moved import changes, moved_scores
+from discovery.moved import (
+    changes,
+    moved_scores,
+    place_evidence,
+    stayed_in_place,
+    taken_places,
+)
 from discovery.objectmap import (
     Geometry,
     alignment_to_truth,
@@ -35,18 +41,19 @@ from discovery.objectmap import (
 from mapping import imageio
 from mapping.annotations import read_instance_boxes
 from mapping.errors import InputError
-from mapping.geometry import transform_points
+from mapping.geometry import inverse, transform_points
 from mapping.sequence import Sequence
 from perception.table import EMBEDDINGS, PROPOSALS, ProposalTable
 from tools.config import ObjectMapConfig, SsodConfig
 from tools.discovery_stage import CLUSTERS, read_cluster_labels, read_embeddings
 from tools.labelling import LABELS, read_labels
-from tools.perception_stage import posed_box_points, run_poses
+from tools.perception_stage import depth_views, posed_box_points, run_poses
 from tools.runs import merge_metrics, run_sequence, write_config
 
 Progress = Callable[..., None]
 OBJECTS = "objects.json"
 MOVED = "moved.json"
+PLACE_POINTS = 400  # an object's points tested in scan B's depth: enough to outvote noise
 PALETTE = np.array(
     [[230, 25, 75], [60, 180, 75], [255, 225, 25], [0, 130, 200], [245, 130, 48],
      [145, 30, 180], [70, 240, 240], [240, 50, 230], [210, 245, 60], [250, 190, 212],
@@ -377,8 +384,17 @@ def moved(run_a: Path, run_b: Path, config: SsodConfig) -> dict:
         raise InputError(run_b / OBJECTS, "its embeddings differ in size from run A's")
     found = changes(emb[0], cen_a, emb[1], cen_b, cfg.moved_max_embedding_distance,
                     cfg.moved_stay_radius_m, cfg.moved_position_weight)  # fmt: skip
+    evidence = {}
+    if cfg.moved_place_share > 0:
+        taken = taken_places(emb[0], cen_a, emb[1], cen_b, cfg.moved_stay_radius_m,
+                             cfg.moved_max_embedding_distance)  # fmt: skip
+        asked = [c.a for c in found if c.status in ("moved", "missing") and c.a not in taken]
+        evidence = place_evidences(run_a, run_b, a, asked, T_A_B, config)
+        found = stayed_in_place(found, evidence, cfg.moved_place_share, cfg.moved_place_least)
     rows = [{"object_a": c.a, "object_b": c.b, "status": c.status, "distance_m": c.distance_m,
-             "label": _label(a, c.a) or _label(b, c.b)} for c in found]  # fmt: skip
+             "label": _label(a, c.a) or _label(b, c.b),
+             "place_views": dict(zip(("on", "through"), evidence[c.a])) if c.a in evidence
+             else None} for c in found]  # fmt: skip
     counts = {s: sum(r["status"] == s for r in rows) for s in ("stayed", "moved", "missing", "new")}
     record = {"run_a": str(run_a), "run_b": str(run_b), "T_A_B": T_A_B.tolist(),
               "counts": counts, "changes": rows}  # fmt: skip
@@ -397,6 +413,32 @@ def moved(run_a: Path, run_b: Path, config: SsodConfig) -> dict:
     _write_moved_map(run_a, run_b, a, found)
     merge_metrics(run_b, moved=metrics)
     return metrics
+
+
+def place_evidences(run_a: Path, run_b: Path, a: dict, asked: list[int], T_A_B: np.ndarray,
+                    config: SsodConfig) -> dict[int, tuple[int, int]]:  # fmt: skip
+    """For each of A's objects ``asked``: ``place_evidence`` of its points (at most
+    ``PLACE_POINTS``) in scan B's frames, by B's poses."""
+    cfg = config.objects
+    if not asked:
+        return {}
+    seq = run_sequence(run_b, config)
+    _, poses = run_poses(run_b, seq, cfg.poses)
+    views = depth_views(seq, poses, cfg.depth_width)
+    T_B_A = inverse(T_A_B)
+    out = {}
+    for i in asked:
+        points = _object_points(run_a, a["objects"][i])
+        points = points[:: max(1, -(-len(points) // PLACE_POINTS))]
+        out[i] = place_evidence(transform_points(T_B_A, points), views,
+                                cfg.moved_place_tolerance_m)  # fmt: skip
+    return out
+
+
+def _object_points(run: Path, record: dict) -> np.ndarray:
+    import open3d as o3d
+
+    return np.asarray(o3d.io.read_point_cloud(str(Path(run) / record["ply"])).points)
 
 
 def _instances(document: dict) -> set[int]:
@@ -436,15 +478,12 @@ def _truly_moved(a: dict, b: dict) -> set[int] | None:
 
 def _write_moved_map(run_a: Path, run_b: Path, a: dict, found) -> None:
     """Run A's map with its objects coloured by fate: stayed green, moved orange, missing red."""
-    import open3d as o3d
-
     shapes, colours = [], []
     colour = {"stayed": [60, 180, 75], "moved": [245, 130, 48], "missing": [230, 25, 75]}
     for c in found:
         if c.a is None:
             continue
-        cloud = o3d.io.read_point_cloud(str(run_a / a["objects"][c.a]["ply"]))
-        points = np.asarray(cloud.points)
+        points = _object_points(run_a, a["objects"][c.a])
         if len(points) >= 4:
             shapes.append(geometry_of(points))
             colours.append(np.array(colour[c.status], np.float64))

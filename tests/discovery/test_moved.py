@@ -4,7 +4,26 @@ from __future__ import annotations
 
 import numpy as np
 
-from discovery.moved import changes, moved_scores
+from discovery.moved import (
+    Change,
+    changes,
+    moved_scores,
+    place_evidence,
+    stayed_in_place,
+    taken_places,
+)
+from mapping.frame import Intrinsics
+from mapping.geometry import make_T
+from perception.association import DepthView
+
+FLAT = Intrinsics(width=100, height=100, fx=50.0, fy=50.0, cx=49.5, cy=49.5)
+
+
+def _wall_view(depth_m: float) -> DepthView:
+    """A camera at the origin looking along +z at a surface ``depth_m`` ahead."""
+    return DepthView(
+        np.full((100, 100), depth_m, np.float32), FLAT, 1.0, make_T(np.eye(3), np.zeros(3))
+    )
 
 
 def _unit(rng, n, dim=8):
@@ -46,3 +65,37 @@ def test_moved_scores():
     assert s["precision"] == 0.5 and s["recall"] == 1 / 3 and s["truly_moved"] == 3
     assert s["judged"] == 5
     assert moved_scores({}, {1}, {1})["precision"] is None
+
+
+def test_place_evidence_meets_a_surface_sees_through_an_empty_place_and_ignores_the_hidden():
+    # An object's face 2 m ahead: a view still showing it there meets every point; one that
+    # sees a wall at 3 m looks through the place; one with a nearer surface learns nothing.
+    points = np.array([[x, y, 2.0] for x in (-0.2, 0.0, 0.2) for y in (-0.1, 0.1)])
+    assert place_evidence(points, [_wall_view(2.01)]) == (6, 0)
+    assert place_evidence(points, [_wall_view(3.0)]) == (0, 6)
+    assert place_evidence(points, [_wall_view(1.0)]) == (0, 0)
+    behind = points * [1, 1, -1]
+    assert place_evidence(behind, [_wall_view(2.0)]) == (0, 0)
+    assert place_evidence(points, [_wall_view(2.0), _wall_view(3.0)]) == (6, 6)
+
+
+def test_an_object_still_seen_in_place_stayed_and_its_look_alike_is_new():
+    found = [Change(0, 1, "moved", 0.6), Change(1, None, "missing", None),
+             Change(2, 0, "moved", 1.5), Change(3, None, "missing", None)]  # fmt: skip
+    evidence = {0: (90, 10), 1: (60, 40), 2: (5, 95), 3: (10, 0)}
+    out = stayed_in_place(found, evidence, share=0.5, least=50)
+    assert [(c.a, c.b, c.status) for c in out] == [
+        (0, None, "stayed"), (1, None, "stayed"), (2, 0, "moved"), (3, None, "missing"),
+        (None, 1, "new"),
+    ]  # fmt: skip
+
+
+def test_a_place_an_unlike_object_holds_is_taken():
+    rng = np.random.default_rng(1)
+    emb_a = _unit(rng, 2)
+    cen_a = np.array([[0, 0, 0], [1, 0, 0]], float)
+    # B: something else 5 cm from A's object 0; A's object 1 itself, 5 cm away.
+    emb_b = np.vstack([-emb_a[0], emb_a[1]])
+    cen_b = cen_a + [0.05, 0, 0]
+    assert taken_places(emb_a, cen_a, emb_b, cen_b, 0.1, 0.8) == {0}
+    assert taken_places(emb_a, cen_a, emb_b, cen_b + [0.2, 0, 0], 0.1, 0.8) == set()
