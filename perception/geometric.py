@@ -33,7 +33,6 @@ class GeometricProposals:
         plane_min_extent_m: float = 0.5,
         max_planes: int = 6,
         ransac_iterations: int = 60,
-        ransac_points: int = 2000,
         jump_ratios: tuple[float, ...] = (0.01, 0.03),
         crease_deg: float | None = 40.0,
         merge_px: int = 0,
@@ -49,7 +48,6 @@ class GeometricProposals:
         self.plane_min_extent_m = plane_min_extent_m
         self.max_planes = max_planes
         self.ransac_iterations = ransac_iterations
-        self.ransac_points = ransac_points
         self.jump_ratios = tuple(jump_ratios)
         self.crease_deg = crease_deg
         self.merge_px = merge_px
@@ -102,39 +100,26 @@ class GeometricProposals:
         if len(flat) < 3:
             return mask.reshape(h, w)
         o3d.utility.random.seed(self.seed)
-        cloud = points.reshape(-1, 3)[flat]
+        cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points.reshape(-1, 3)[flat]))
         remaining = np.arange(len(flat))
         least = max(3, int(self.plane_min_share * len(flat)))
         for _ in range(self.max_planes):
             if len(remaining) < least:
                 break
-            normal, offset = self.plane_of(cloud[remaining])
-            distance = np.abs(cloud[remaining] @ normal + offset)
-            inliers = np.flatnonzero(distance <= self.plane_distance_m)
+            part = cloud.select_by_index(remaining)
+            # Threads would draw RANSAC's samples from the seeded generator in any order.
+            with open3d_threads(1):
+                _, inliers = part.segment_plane(
+                    self.plane_distance_m, 3, self.ransac_iterations, probability=0.9999
+                )
+            inliers = np.asarray(inliers, dtype=np.int64)
             if len(inliers) < least:
                 break
             chosen = remaining[inliers]
-            if minor_extent_m(cloud[chosen]) >= self.plane_min_extent_m:
+            if minor_extent_m(np.asarray(cloud.points)[chosen]) >= self.plane_min_extent_m:
                 mask[flat[chosen]] = True
             remaining = np.delete(remaining, inliers)
         return mask.reshape(h, w)
-
-    def plane_of(self, points: np.ndarray) -> tuple[np.ndarray, float]:
-        """(unit normal (3,), offset) of the dominant plane of ``points`` (N,3), by Open3D's
-        RANSAC on an even sample of at most ``ransac_points`` of them: a plane large enough to
-        be structure holds thousands of points, so the sample finds it as the whole set would."""
-        import open3d as o3d
-
-        sample = points[:: max(1, -(-len(points) // self.ransac_points))]
-        cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(sample))
-        # Threads would draw RANSAC's samples from the seeded generator in any order.
-        with open3d_threads(1):
-            model, _ = cloud.segment_plane(
-                self.plane_distance_m, 3, self.ransac_iterations, probability=0.9999
-            )
-        model = np.asarray(model, np.float64)
-        scale = max(float(np.linalg.norm(model[:3])), 1e-12)
-        return model[:3] / scale, float(model[3]) / scale
 
 
 def minor_extent_m(points: np.ndarray) -> float:

@@ -278,9 +278,6 @@ class GeometricConfig(Section):
     )
     max_planes: int = Field(6, ge=0, description="Planes tried per frame.")
     ransac_iterations: int = Field(60, ge=1, description="RANSAC iterations per plane.")
-    ransac_points: int = Field(
-        2000, ge=3, description="RANSAC runs on an even sample of at most this many points."
-    )
     jump_ratios: list[float] = Field(
         default_factory=lambda: [0.01, 0.03],
         description="Depth jumps (share of depth) that cut segments; one scale each.",

@@ -64,11 +64,11 @@ def test_depth_edges_mark_only_the_far_side():
     assert edges[:, 3].all() and not edges[:, 2].any()
 
 
-def test_structure_from_a_sample_of_the_points_is_the_floor_and_wall():
-    # RANSAC on 300 of the frame's points still takes the whole floor and wall, and of the
-    # objects only the rows within the inlier distance of the floor.
+def test_structure_is_the_floor_and_wall():
+    # RANSAC takes the whole floor and wall, and of the objects only the rows within the
+    # inlier distance of the floor.
     frame, instance = render(pose(0.0, 0.0, 0.0))
-    source = GeometricProposals(width=160, ransac_points=300)
+    source = GeometricProposals(width=160)
     depth, small = downscaled_depth(frame.depth_m, frame.intrinsics, 160)
     valid = depth > 0
     structure = source.structure(backproject(depth, small.K), valid)
