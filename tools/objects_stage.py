@@ -17,6 +17,7 @@ trajectories first aligned to ground truth as for ATE.
 from __future__ import annotations
 
 import json
+import warnings
 from collections.abc import Callable
 from pathlib import Path
 
@@ -43,11 +44,12 @@ from mapping.annotations import read_instance_boxes
 from mapping.errors import InputError
 from mapping.geometry import inverse, transform_points
 from mapping.sequence import Sequence
+from perception.association import DepthView
 from perception.table import EMBEDDINGS, PROPOSALS, ProposalTable
 from tools.config import ObjectMapConfig, SsodConfig
 from tools.discovery_stage import CLUSTERS, read_cluster_labels, read_embeddings
 from tools.labelling import LABELS, read_labels
-from tools.perception_stage import depth_views, posed_box_points, run_poses
+from tools.perception_stage import posed_box_points, run_poses
 from tools.runs import merge_metrics, run_sequence, write_config
 
 Progress = Callable[..., None]
@@ -418,20 +420,31 @@ def moved(run_a: Path, run_b: Path, config: SsodConfig) -> dict:
 def place_evidences(run_a: Path, run_b: Path, a: dict, asked: list[int], T_A_B: np.ndarray,
                     config: SsodConfig) -> dict[int, tuple[int, int]]:  # fmt: skip
     """For each of A's objects ``asked``: ``place_evidence`` of its points (at most
-    ``PLACE_POINTS``) in scan B's frames, by B's poses."""
+    ``PLACE_POINTS``) in scan B's frames, by B's poses, one frame in memory at a time; {} with a
+    warning where B's frames or poses cannot be had (matching alone decides then)."""
     cfg = config.objects
     if not asked:
         return {}
-    seq = run_sequence(run_b, config)
-    _, poses = run_poses(run_b, seq, cfg.poses)
-    views = depth_views(seq, poses, cfg.depth_width)
+    try:
+        seq = run_sequence(run_b, config)
+        _, poses = run_poses(run_b, seq, cfg.poses)
+    except InputError as err:
+        warnings.warn(f"{err}: what moved is judged by matching alone", stacklevel=2)
+        return {}
     T_B_A = inverse(T_A_B)
-    out = {}
+    points = {}
     for i in asked:
-        points = _object_points(run_a, a["objects"][i])
-        points = points[:: max(1, -(-len(points) // PLACE_POINTS))]
-        out[i] = place_evidence(transform_points(T_B_A, points), views,
-                                cfg.moved_place_tolerance_m)  # fmt: skip
+        p = _object_points(run_a, a["objects"][i])
+        points[i] = transform_points(T_B_A, p[:: max(1, -(-len(p) // PLACE_POINTS))])
+    out = dict.fromkeys(asked, (0, 0))
+    for f, T in enumerate(poses):
+        if T is None:
+            continue
+        frame = seq.frame(f)
+        view = DepthView.of(frame.depth_m, frame.intrinsics, T, cfg.depth_width)
+        for i, p in points.items():
+            on, through = place_evidence(p, [view], cfg.moved_place_tolerance_m)
+            out[i] = (out[i][0] + on, out[i][1] + through)
     return out
 
 

@@ -12,18 +12,7 @@ from discovery.moved import (
     stayed_in_place,
     taken_places,
 )
-from mapping.frame import Intrinsics
-from mapping.geometry import make_T
-from perception.association import DepthView
-
-FLAT = Intrinsics(width=100, height=100, fx=50.0, fy=50.0, cx=49.5, cy=49.5)
-
-
-def _wall_view(depth_m: float) -> DepthView:
-    """A camera at the origin looking along +z at a surface ``depth_m`` ahead."""
-    return DepthView(
-        np.full((100, 100), depth_m, np.float32), FLAT, 1.0, make_T(np.eye(3), np.zeros(3))
-    )
+from tests.perception.scene import flat_view
 
 
 def _unit(rng, n, dim=8):
@@ -71,12 +60,12 @@ def test_place_evidence_meets_a_surface_sees_through_an_empty_place_and_ignores_
     # An object's face 2 m ahead: a view still showing it there meets every point; one that
     # sees a wall at 3 m looks through the place; one with a nearer surface learns nothing.
     points = np.array([[x, y, 2.0] for x in (-0.2, 0.0, 0.2) for y in (-0.1, 0.1)])
-    assert place_evidence(points, [_wall_view(2.01)]) == (6, 0)
-    assert place_evidence(points, [_wall_view(3.0)]) == (0, 6)
-    assert place_evidence(points, [_wall_view(1.0)]) == (0, 0)
+    assert place_evidence(points, [flat_view(0.0, 2.01)]) == (6, 0)
+    assert place_evidence(points, [flat_view(0.0, 3.0)]) == (0, 6)
+    assert place_evidence(points, [flat_view(0.0, 1.0)]) == (0, 0)
     behind = points * [1, 1, -1]
-    assert place_evidence(behind, [_wall_view(2.0)]) == (0, 0)
-    assert place_evidence(points, [_wall_view(2.0), _wall_view(3.0)]) == (6, 6)
+    assert place_evidence(behind, [flat_view(0.0, 2.0)]) == (0, 0)
+    assert place_evidence(points, [flat_view(0.0, 2.0), flat_view(0.0, 3.0)]) == (6, 6)
 
 
 def test_an_object_still_seen_in_place_stayed_and_its_look_alike_is_new():

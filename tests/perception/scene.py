@@ -8,6 +8,7 @@ import open3d as o3d
 
 from mapping.frame import BoxAnnotation, Frame, Intrinsics
 from mapping.geometry import make_T
+from perception.association import DepthView
 
 INTRINSICS = Intrinsics(width=320, height=240, fx=260.0, fy=260.0, cx=159.5, cy=119.5)
 # Boxes (id, min corner, size) in a world with z up; the camera looks along +x.
@@ -66,3 +67,12 @@ def render(T_world_cam: np.ndarray, index: int = 0) -> tuple[Frame, np.ndarray]:
 def visible_box(instance: np.ndarray, i: int) -> tuple[float, float, float, float]:
     rows, cols = np.nonzero(instance == i)
     return float(cols.min()), float(rows.min()), float(cols.max() + 1), float(rows.max() + 1)
+
+
+FLAT = Intrinsics(width=200, height=200, fx=100.0, fy=100.0, cx=99.5, cy=99.5)
+
+
+def flat_view(x_m: float = 0.0, depth_m: float = 2.0) -> DepthView:
+    """A camera at x looking along +z at a flat surface ``depth_m`` ahead, full resolution."""
+    T = make_T(np.eye(3), np.array([x_m, 0.0, 0.0]))
+    return DepthView(np.full((200, 200), depth_m, np.float32), FLAT, 1.0, T)

@@ -1,7 +1,6 @@
 import numpy as np
 import pytest
 
-from mapping.frame import Intrinsics
 from mapping.geometry import box_iou, make_T
 from perception.association import (
     AssociationRule,
@@ -13,20 +12,12 @@ from perception.association import (
     matched,
     projected_boxes,
 )
-from tests.perception.scene import pose, render
-
-FLAT = Intrinsics(width=200, height=200, fx=100.0, fy=100.0, cx=99.5, cy=99.5)
-
-
-def _flat_view(x_m: float) -> DepthView:
-    """A camera at x looking at a wall 2 m ahead (depth 2 m everywhere), full resolution."""
-    T = make_T(np.eye(3), np.array([x_m, 0.0, 0.0]))
-    return DepthView(np.full((200, 200), 2.0, np.float32), FLAT, 1.0, T)
+from tests.perception.scene import FLAT, flat_view, pose, render
 
 
 def test_paper_rule_on_a_hand_built_case_gives_the_papers_result():
     # Moving the camera 0.2 m right moves a point 2 m away 100 * 0.2 / 2 = 10 px left.
-    view_k, view_l = _flat_view(0.0), _flat_view(0.2)
+    view_k, view_l = flat_view(0.0), flat_view(0.2)
     boxes_k = np.array([[100, 100, 140, 140], [20, 20, 60, 60]], np.float32)
     boxes_l = np.array(
         [
@@ -63,7 +54,7 @@ def _associated(view_k, view_l, boxes_k, boxes_l, rule):
 
 
 def test_paper_rule_keeps_a_weak_match_above_its_threshold():
-    view_k, view_l = _flat_view(0.0), _flat_view(0.2)
+    view_k, view_l = flat_view(0.0), flat_view(0.2)
     boxes_k = np.array([[100, 100, 140, 140]], np.float32)
     boxes_l = np.array([[120, 100, 160, 140]], np.float32)  # IoU 0.143 with the projection
     i, j, iou = _associated(view_k, view_l, boxes_k, boxes_l, AssociationRule.paper())
@@ -123,7 +114,7 @@ def test_frames_facing_away_are_not_paired():
 
 def test_an_occluded_box_is_not_projected():
     # A near wall (1 m) in frame l hides everything the 2 m wall of frame k shows.
-    view_k = _flat_view(0.0)
+    view_k = flat_view(0.0)
     near = DepthView(np.full((200, 200), 1.0, np.float32), FLAT, 1.0, view_k.T_world_cam)
     points = BoxPoints(view_k, np.array([[80, 80, 120, 120]], np.float32), 0.3)
     _, exists, _ = projected_boxes(points, view_k.T_world_cam, near, (0.05, 0.03), 0.5)
@@ -133,7 +124,7 @@ def test_an_occluded_box_is_not_projected():
 
 
 def test_box_iou_of_projection_is_symmetric_for_the_improved_rule():
-    view_k, view_l = _flat_view(0.0), _flat_view(0.2)
+    view_k, view_l = flat_view(0.0), flat_view(0.2)
     boxes_k = np.array([[100, 100, 140, 140]], np.float32)
     boxes_l = np.array([[90, 100, 130, 140]], np.float32)
     i, j, iou = _associated(view_k, view_l, boxes_k, boxes_l, AssociationRule())
@@ -184,7 +175,7 @@ def test_box_centres_lie_on_their_objects_from_any_viewpoint():
 
 
 def test_a_box_without_depth_has_no_centre():
-    view = _flat_view(0.0)
+    view = flat_view(0.0)
     empty = DepthView(np.zeros((200, 200), np.float32), FLAT, 1.0, view.T_world_cam)
     boxes = np.array([[80, 80, 120, 120]], np.float32)
     assert np.isnan(BoxPoints(empty, boxes, 0.15).centres_m()).all()
@@ -194,7 +185,7 @@ def test_a_box_without_depth_has_no_centre():
 def test_projected_boxes_of_boxes_with_and_without_points():
     # Frame l 0.5 m to the right of k, both facing the same 2 m wall: k's points move 25 px
     # left in l; a box beyond the image holds no points and is not projected.
-    view_k, view_l = _flat_view(0.0), _flat_view(0.5)
+    view_k, view_l = flat_view(0.0), flat_view(0.5)
     boxes = np.array([[80, 80, 120, 120], [300, 300, 340, 340], [40, 60, 100, 90]], np.float32)
     points = BoxPoints(view_k, boxes, None)
     projected, exists, depth = projected_boxes(points, view_k.T_world_cam, view_l)

@@ -1,12 +1,14 @@
-"""The object map's choice of objects: furniture dropped before the merge, unions kept sized."""
+"""The object map's choice of objects (furniture dropped before the merge, unions kept sized)
+and what moved's depth check."""
 
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from discovery.objectmap import geometry_of
-from tools.config import ObjectMapConfig
-from tools.objects_stage import object_groups
+from tools.config import ObjectMapConfig, SsodConfig
+from tools.objects_stage import object_groups, place_evidences
 
 
 def _box(rng, centre, sides, n=4000):
@@ -40,3 +42,10 @@ def test_clusters_whose_union_is_not_object_sized_stay_apart():
     cfg = ObjectMapConfig(merge_overlap=0.3)
     groups, oversized = object_groups(_shapes(raw), raw, cfg)
     assert [g for g, _ in groups] == [[3], [4]] and oversized == []
+
+
+def test_without_scan_b_s_frames_what_moved_falls_back_to_matching(tmp_path):
+    with pytest.warns(UserWarning, match="judged by matching alone"):
+        found = place_evidences(tmp_path / "a", tmp_path / "b", {"objects": []}, [0], np.eye(4),
+                                SsodConfig())  # fmt: skip
+    assert found == {}
