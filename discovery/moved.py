@@ -22,7 +22,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from mapping.geometry import project
-from perception.association import DepthView
+from perception.association import DepthView, depth_under
 
 
 @dataclass(frozen=True)
@@ -53,8 +53,7 @@ def changes(
     na, nb = len(embeddings_a), len(embeddings_b)
     pairs: list[tuple[int, int]] = []
     if na and nb:
-        emb = np.linalg.norm(embeddings_a[:, None, :] - embeddings_b[None, :, :], axis=2)
-        moved = np.linalg.norm(centroids_a_m[:, None, :] - centroids_b_in_a_m[None, :, :], axis=2)
+        emb, moved = _distances(embeddings_a, centroids_a_m, embeddings_b, centroids_b_in_a_m)
         cost = emb + position_weight * np.minimum(moved / position_scale_m, 1.0)
         for i, j in zip(*linear_sum_assignment(cost)):
             if emb[i, j] <= max_embedding_distance:
@@ -73,31 +72,35 @@ def changes(
     return out
 
 
+def point_views(
+    points_m: np.ndarray, view: DepthView, tolerance_m: float = 0.04, tolerance_share: float = 0.02
+) -> tuple[np.ndarray, np.ndarray]:
+    """(on, through), each (N,) bool: which of the (N,3) ``points_m`` ``view`` (posed in the
+    points' frame) sees meet a measured surface within ``tolerance_m`` plus ``tolerance_share``
+    of the depth, and which it sees beyond. Points outside the view, or hidden behind a nearer
+    surface, are neither."""
+    uv, z = project(view.intrinsics.K, view.T_world_cam, points_m)
+    seen, measured = depth_under(view, uv[:, 0], uv[:, 1], z > 0.1)
+    tolerance = tolerance_m + tolerance_share * z
+    seen &= measured > 0
+    return seen & (np.abs(measured - z) <= tolerance), seen & (measured > z + tolerance)
+
+
 def place_evidence(
     points_m: np.ndarray,
     views: Iterable[DepthView],
     tolerance_m: float = 0.04,
     tolerance_share: float = 0.02,
 ) -> tuple[int, int]:
-    """(on, through): of the (N,3) ``points_m`` seen by ``views`` (``DepthView``s posed in the
-    points' frame), how many point-views meet a measured surface within ``tolerance_m`` plus
-    ``tolerance_share`` of the depth (something is still there), and how many see beyond the
-    point (its place is empty now). Points outside a view, or hidden behind a nearer surface,
-    count for neither."""
+    """(on, through): over ``views``, how many point-views of ``point_views`` meet a surface
+    (something is still there) and how many see beyond the point (its place is empty now);
+    unposed views count for nothing."""
     on = through = 0
     for view in views:
         if view.T_world_cam is None or not len(points_m):
             continue
-        uv, z = project(view.intrinsics.K, view.T_world_cam, points_m)
-        u, v = np.round(np.nan_to_num(uv, nan=-1.0, posinf=-1.0, neginf=-1.0)).astype(np.int64).T
-        h, w = view.depth_m.shape
-        inside = (z > 0.1) & (u >= 0) & (u < w) & (v >= 0) & (v < h)
-        z = z[inside]
-        measured = view.depth_m[v[inside], u[inside]]
-        tolerance = tolerance_m + tolerance_share * z
-        valid = measured > 0
-        on += int(np.sum(valid & (np.abs(measured - z) <= tolerance)))
-        through += int(np.sum(valid & (measured > z + tolerance)))
+        hit, past = point_views(points_m, view, tolerance_m, tolerance_share)
+        on, through = on + int(hit.sum()), through + int(past.sum())
     return on, through
 
 
@@ -114,10 +117,15 @@ def taken_places(
     the place, so depth found there says nothing of A's."""
     if not len(embeddings_a) or not len(embeddings_b):
         return set()
-    near = np.linalg.norm(centroids_a_m[:, None] - centroids_b_in_a_m[None], axis=2) <= radius_m
-    unlike = np.linalg.norm(embeddings_a[:, None] - embeddings_b[None], axis=2)
-    unlike = unlike > max_embedding_distance
-    return {int(i) for i in np.flatnonzero((near & unlike).any(axis=1))}
+    emb, apart = _distances(embeddings_a, centroids_a_m, embeddings_b, centroids_b_in_a_m)
+    taken = (apart <= radius_m) & (emb > max_embedding_distance)
+    return {int(i) for i in np.flatnonzero(taken.any(axis=1))}
+
+
+def _distances(emb_a, cen_a, emb_b, cen_b) -> tuple[np.ndarray, np.ndarray]:
+    """(na, nb) embedding distances and centroid distances (m) of every pair of objects."""
+    return (np.linalg.norm(emb_a[:, None, :] - emb_b[None, :, :], axis=2),
+            np.linalg.norm(cen_a[:, None, :] - cen_b[None, :, :], axis=2))  # fmt: skip
 
 
 def stayed_in_place(
@@ -129,9 +137,9 @@ def stayed_in_place(
     kept: list[Change] = []
     freed: list[int] = []
     for c in found:
-        on, through = evidence.get(c.a, (0, 0)) if c.a is not None else (0, 0)
+        on, through = evidence.get(c.a, (0, 0))
         there = on + through >= least and on >= share * (on + through)
-        if c.a is not None and c.status in ("moved", "missing") and there:
+        if c.status in ("moved", "missing") and there:
             kept.append(Change(c.a, None, "stayed", None))
             if c.b is not None:
                 freed.append(c.b)

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 
@@ -105,14 +106,17 @@ class BoxPoints:
             members.append(inside)
         self.index = np.concatenate(members) if members else np.zeros(0, np.int64)
         self.starts = np.cumsum([0] + [len(m) for m in members])
-        # The points some box holds, and ``index`` into them: projecting a frame's boxes into
-        # each of its partners moves these alone, not the whole frame.
-        self.used, self.local = np.unique(self.index, return_inverse=True)
         # (n,) mean depth of each box's points (m), NaN for a box without any.
         self.depth_m = np.array([z[m].mean() if len(m) else np.nan for m in members])
 
     def __len__(self) -> int:
         return len(self.starts) - 1
+
+    @cached_property
+    def compact(self) -> tuple[np.ndarray, np.ndarray]:
+        """(the points some box holds (M',) ids into ``points``, ``index`` into those):
+        projecting a frame's boxes into each of its partners moves these alone."""
+        return np.unique(self.index, return_inverse=True)
 
     def centres_m(self) -> np.ndarray:
         """(n, 3) camera-frame median of each box's points (m), NaN rows for a box without any.
@@ -146,20 +150,17 @@ def projected_boxes(
     exists = np.zeros(n, dtype=bool)
     if n == 0 or len(points.index) == 0:
         return boxes, exists, np.full(n, np.nan)
-    cam = transform_points(inverse(view_l.T_world_cam) @ T_k, points.points[points.used])
+    used, gathered = points.compact
+    cam = transform_points(inverse(view_l.T_world_cam) @ T_k, points.points[used])
     K = view_l.intrinsics.K
     z = cam[:, 2]
     ahead = z > 1e-6
     zs = np.where(ahead, z, 1.0)
     u = cam[:, 0] / zs * K[0, 0] + K[0, 2]  # in l's downscaled pixels
     v = cam[:, 1] / zs * K[1, 1] + K[1, 2]
-    h, w = view_l.depth_m.shape
     keep = ahead.copy()
     if occlusion is not None:
-        iu, iv = np.round(u).astype(np.int64), np.round(v).astype(np.int64)
-        seen = ahead & (iu >= 0) & (iu < w) & (iv >= 0) & (iv < h)
-        measured = np.zeros_like(z)
-        measured[seen] = view_l.depth_m[iv[seen], iu[seen]]
+        seen, measured = depth_under(view_l, u, v, ahead)
         hidden = seen & (measured > 0) & (measured < z - occlusion[0] - occlusion[1] * z)
         keep = seen & ~hidden
     s = view_l.scale
@@ -167,7 +168,6 @@ def projected_boxes(
     # downscaled pixel, s full-size pixels wide, so the box reaches half of one past its centre.
     u_full = (u + 0.5) * s
     v_full = (v + 0.5) * s
-    gathered = points.local
     ok = keep[gathered]
     counts = np.diff(points.starts)
     box_of = np.repeat(np.arange(n), counts)
@@ -194,6 +194,20 @@ def projected_boxes(
     boxes[:, 1::2] = np.clip(boxes[:, 1::2], 0, H)
     exists &= (boxes[:, 2] > boxes[:, 0]) & (boxes[:, 3] > boxes[:, 1])
     return boxes, exists, depth
+
+
+def depth_under(
+    view: DepthView, u: np.ndarray, v: np.ndarray, ahead: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """(seen (N,): points ``ahead`` of the camera whose (u, v), in the view's downscaled
+    pixels, round into its image; the view's depth (N,) at those pixels, 0 where not seen)."""
+    h, w = view.depth_m.shape
+    with np.errstate(invalid="ignore"):  # u, v of points not ahead may be NaN: never used
+        iu, iv = np.round(u).astype(np.int64), np.round(v).astype(np.int64)
+    seen = ahead & (iu >= 0) & (iu < w) & (iv >= 0) & (iv < h)
+    measured = np.zeros(len(seen), view.depth_m.dtype)
+    measured[seen] = view.depth_m[iv[seen], iu[seen]]
+    return seen, measured
 
 
 def matched(iou: np.ndarray, min_iou: float, mutual: bool) -> tuple[np.ndarray, np.ndarray]:

@@ -27,7 +27,7 @@ from discovery.evaluation import discovery_scores
 from discovery.moved import (
     changes,
     moved_scores,
-    place_evidence,
+    point_views,
     stayed_in_place,
     taken_places,
 )
@@ -44,12 +44,11 @@ from mapping.annotations import read_instance_boxes
 from mapping.errors import InputError
 from mapping.geometry import inverse, transform_points
 from mapping.sequence import Sequence
-from perception.association import DepthView
 from perception.table import EMBEDDINGS, PROPOSALS, ProposalTable
 from tools.config import ObjectMapConfig, SsodConfig
 from tools.discovery_stage import CLUSTERS, read_cluster_labels, read_embeddings
 from tools.labelling import LABELS, read_labels
-from tools.perception_stage import posed_box_points, run_poses
+from tools.perception_stage import iter_depth_views, posed_box_points, run_poses
 from tools.runs import merge_metrics, run_sequence, write_config
 
 Progress = Callable[..., None]
@@ -386,12 +385,13 @@ def moved(run_a: Path, run_b: Path, config: SsodConfig) -> dict:
         raise InputError(run_b / OBJECTS, "its embeddings differ in size from run A's")
     found = changes(emb[0], cen_a, emb[1], cen_b, cfg.moved_max_embedding_distance,
                     cfg.moved_stay_radius_m, cfg.moved_position_weight)  # fmt: skip
+    points_a = {n: _object_points(run_a, o) for n, o in enumerate(a["objects"])}
     evidence = {}
     if cfg.moved_place_share > 0:
         taken = taken_places(emb[0], cen_a, emb[1], cen_b, cfg.moved_stay_radius_m,
                              cfg.moved_max_embedding_distance)  # fmt: skip
         asked = [c.a for c in found if c.status in ("moved", "missing") and c.a not in taken]
-        evidence = place_evidences(run_a, run_b, a, asked, T_A_B, config)
+        evidence = place_evidences(run_b, points_a, asked, T_A_B, config)
         found = stayed_in_place(found, evidence, cfg.moved_place_share, cfg.moved_place_least)
     rows = [{"object_a": c.a, "object_b": c.b, "status": c.status, "distance_m": c.distance_m,
              "label": _label(a, c.a) or _label(b, c.b),
@@ -412,16 +412,19 @@ def moved(run_a: Path, run_b: Path, config: SsodConfig) -> dict:
         metrics.update(moved_scores(reported, truth, present))
     record["metrics"] = metrics
     imageio.atomic_write_text(run_b / MOVED, json.dumps(record, indent=1))
-    _write_moved_map(run_a, run_b, a, found)
+    _write_moved_map(run_a, run_b, points_a, found)
     merge_metrics(run_b, moved=metrics)
     return metrics
 
 
-def place_evidences(run_a: Path, run_b: Path, a: dict, asked: list[int], T_A_B: np.ndarray,
-                    config: SsodConfig) -> dict[int, tuple[int, int]]:  # fmt: skip
-    """For each of A's objects ``asked``: ``place_evidence`` of its points (at most
-    ``PLACE_POINTS``) in scan B's frames, by B's poses, one frame in memory at a time; {} with a
-    warning where B's frames or poses cannot be had (matching alone decides then)."""
+def place_evidences(
+    run_b: Path, points_a: dict[int, np.ndarray], asked: list[int], T_A_B: np.ndarray,
+    config: SsodConfig,
+) -> dict[int, tuple[int, int]]:  # fmt: skip
+    """For each of A's objects ``asked``: ``place_evidence`` of its points (``points_a``, at
+    most ``PLACE_POINTS`` of them) in scan B's frames, by B's poses, one frame in memory at a
+    time and every object's points projected at once; {} with a warning where B's frames or
+    poses cannot be had (matching alone decides then)."""
     cfg = config.objects
     if not asked:
         return {}
@@ -431,21 +434,17 @@ def place_evidences(run_a: Path, run_b: Path, a: dict, asked: list[int], T_A_B: 
     except InputError as err:
         warnings.warn(f"{err}: what moved is judged by matching alone", stacklevel=2)
         return {}
-    T_B_A = inverse(T_A_B)
-    points = {}
-    for i in asked:
-        p = _object_points(run_a, a["objects"][i])
-        points[i] = transform_points(T_B_A, p[:: max(1, -(-len(p) // PLACE_POINTS))])
-    out = dict.fromkeys(asked, (0, 0))
-    for f, T in enumerate(poses):
-        if T is None:
+    sampled = [points_a[i][:: max(1, -(-len(points_a[i]) // PLACE_POINTS))] for i in asked]
+    owner = np.repeat(np.arange(len(asked)), [len(p) for p in sampled])
+    points = transform_points(inverse(T_A_B), np.concatenate(sampled).reshape(-1, 3))
+    on, through = np.zeros(len(asked), np.int64), np.zeros(len(asked), np.int64)
+    for view in iter_depth_views(seq, poses, cfg.depth_width):
+        if view.T_world_cam is None or not len(points):
             continue
-        frame = seq.frame(f)
-        view = DepthView.of(frame.depth_m, frame.intrinsics, T, cfg.depth_width)
-        for i, p in points.items():
-            on, through = place_evidence(p, [view], cfg.moved_place_tolerance_m)
-            out[i] = (out[i][0] + on, out[i][1] + through)
-    return out
+        hit, past = point_views(points, view, cfg.moved_place_tolerance_m)
+        on += np.bincount(owner[hit], minlength=len(asked))
+        through += np.bincount(owner[past], minlength=len(asked))
+    return {i: (int(on[n]), int(through[n])) for n, i in enumerate(asked)}
 
 
 def _object_points(run: Path, record: dict) -> np.ndarray:
@@ -489,14 +488,14 @@ def _truly_moved(a: dict, b: dict) -> set[int] | None:
     }  # fmt: skip
 
 
-def _write_moved_map(run_a: Path, run_b: Path, a: dict, found) -> None:
+def _write_moved_map(run_a: Path, run_b: Path, points_a: dict[int, np.ndarray], found) -> None:
     """Run A's map with its objects coloured by fate: stayed green, moved orange, missing red."""
     shapes, colours = [], []
     colour = {"stayed": [60, 180, 75], "moved": [245, 130, 48], "missing": [230, 25, 75]}
     for c in found:
         if c.a is None:
             continue
-        points = _object_points(run_a, a["objects"][c.a])
+        points = points_a[c.a]
         if len(points) >= 4:
             shapes.append(geometry_of(points))
             colours.append(np.array(colour[c.status], np.float64))

@@ -241,13 +241,17 @@ def _mapping_mode(run: Path) -> str:
 
 
 def depth_views(seq: Sequence, poses, width: int, progress: Progress | None = None):
-    views = []
+    return list(iter_depth_views(seq, poses, width, progress))
+
+
+def iter_depth_views(seq: Sequence, poses, width: int, progress: Progress | None = None):
+    """Each frame's ``DepthView`` at ``width`` px with its pose (None: unposed), read one at a
+    time; ``progress("depth", n, frames)`` after each."""
     for i in range(len(seq)):
         frame = seq.frame(i)
-        views.append(DepthView.of(frame.depth_m, frame.intrinsics, poses[i], width))
+        yield DepthView.of(frame.depth_m, frame.intrinsics, poses[i], width)
         if progress:
             progress("depth", i + 1, len(seq))
-    return views
 
 
 def posed_box_points(

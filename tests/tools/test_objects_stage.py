@@ -46,6 +46,6 @@ def test_clusters_whose_union_is_not_object_sized_stay_apart():
 
 def test_without_scan_b_s_frames_what_moved_falls_back_to_matching(tmp_path):
     with pytest.warns(UserWarning, match="judged by matching alone"):
-        found = place_evidences(tmp_path / "a", tmp_path / "b", {"objects": []}, [0], np.eye(4),
+        found = place_evidences(tmp_path / "b", {0: np.zeros((5, 3))}, [0], np.eye(4),
                                 SsodConfig())  # fmt: skip
     assert found == {}
