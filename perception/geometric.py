@@ -23,6 +23,7 @@ class GeometricProposals:
     """Depth-segmentation proposals (the default source)."""
 
     name = "geometric"
+    per_frame = True  # RANSAC is seeded per frame
 
     def __init__(
         self,

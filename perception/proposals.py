@@ -33,9 +33,12 @@ class Proposals:
 
 
 class ProposalSource(Protocol):
-    """Anything that proposes boxes for a frame."""
+    """Anything that proposes boxes for a frame. ``per_frame``: a frame's proposals depend on
+    that frame alone, whichever process makes them, and the source pickles (frames may then
+    be proposed in several processes at once)."""
 
     name: str
+    per_frame: bool
 
     def propose(self, frame: Frame) -> Proposals: ...
 
@@ -85,6 +88,7 @@ class GtProposals:
     """The annotated boxes as proposals (score 1): the upper bound for ablations."""
 
     name = "gt"
+    per_frame = False  # reading the boxes is all it does
 
     def __init__(self, max_count: int = 100) -> None:
         self.max_count = max_count

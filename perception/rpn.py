@@ -15,6 +15,7 @@ class RpnProposals:
     """The RPN's boxes and objectness probabilities, size-filtered and capped."""
 
     name = "rpn"
+    per_frame = False  # one network in one process, computing with torch's threads
 
     def __init__(
         self,

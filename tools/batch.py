@@ -143,11 +143,14 @@ def tasks_of(home: Home) -> list[Task]:
     return tasks
 
 
-def run_group(home: Home, stages: list[str], *_after) -> dict:
-    """One task: the home's ``stages`` (``_after`` are the results of the tasks it waited for,
-    which Ray hands over once they are done)."""
+def run_group(home: Home, stages: list[str], cpus: float | None = None, *_after) -> dict:
+    """One task: the home's ``stages`` on ``cpus`` of the machine's cores (None: all of them;
+    ``_after`` are the results of the tasks it waited for, which Ray hands over once they are
+    done)."""
+    from perception.frame_pool import share_cores
     from tools.pipeline import run
 
+    share_cores(None if cpus is None else max(1, int(cpus)))
     started = time.perf_counter()
     result = run(home.train, home.out, home.config, home.test, only=stages, beside=False)
     return {"stages": result["stages"], "seconds": time.perf_counter() - started}
@@ -212,7 +215,7 @@ class RayTasks:
         upstream = [self._refs[a] for a in after]
         options = {"num_cpus": cpus, "num_gpus": self._gpus if task.gpu else 0, "name": key}
         self._refs[key] = self._remote.options(**options).remote(home, list(task.stages),
-                                                                 *upstream)  # fmt: skip
+                                                                 cpus, *upstream)  # fmt: skip
         return key
 
     def next_done(self, pending: list[str]) -> tuple[str, dict | BaseException]:

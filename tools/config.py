@@ -305,6 +305,12 @@ class ProposalsConfig(Section):
         800, ge=32, description="rpn: images resized to this short side first (px)."
     )
     device: str = Field("auto", description="rpn: auto, cpu or cuda[:N].")
+    workers: int = Field(
+        0,
+        ge=0,
+        description="geometric: processes proposing frames at once (0 = every core ssod may"
+        " use, 1 = this process alone); the proposals are the same whatever the count.",
+    )
     geometric: GeometricConfig = Field(default_factory=GeometricConfig)
 
 

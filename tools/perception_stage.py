@@ -42,6 +42,7 @@ from perception.evaluation import (
     retrieval_queries,
     retrieval_r1,
 )
+from perception.frame_pool import pool_workers, proposed_frames
 from perception.frcnn import RANDOM, device_of
 from perception.geometric import GeometricProposals
 from perception.objectness import object_cues
@@ -164,7 +165,8 @@ def propose(run: Path, config: SsodConfig, progress: Progress | None = None) -> 
     seq = run_sequence(run, config)
     write_config(run, config)
     source = proposal_source(config.perception)
-    table, (hit, counted, seconds) = proposal_table(seq, source, progress)
+    workers = pool_workers(config.perception.proposals.workers)
+    table, (hit, counted, seconds) = proposal_table(seq, source, progress, workers)
     table.write(run / PROPOSALS)
     counts = np.bincount(table.frame, minlength=len(seq))
     metrics = {
@@ -181,30 +183,29 @@ def propose(run: Path, config: SsodConfig, progress: Progress | None = None) -> 
 
 
 def proposal_table(
-    seq: Sequence, source: ProposalSource, progress: Progress | None = None
+    seq: Sequence, source: ProposalSource, progress: Progress | None = None, workers: int = 1
 ) -> tuple[ProposalTable, tuple[int, int, float]]:
-    """(the proposals of every frame, (annotated boxes a proposal covers, annotated boxes
-    counted, seconds spent proposing))."""
+    """(the proposals of every frame, by ``workers`` processes where the source allows it,
+    (annotated boxes a proposal covers, annotated boxes counted, seconds spent reading and
+    proposing))."""
     rows = {k: [] for k in ("frame", "name", "boxes", "score", "gt")}
     hit = counted = 0
-    seconds = 0.0
-    for i in range(len(seq)):
-        frame = seq.frame(i)
-        started = time.perf_counter()
-        proposals = source.propose(frame)
-        seconds += time.perf_counter() - started
+    started = time.perf_counter()
+    for i, proposals in enumerate(proposed_frames(seq, source, workers)):
         rows["frame"].append(np.full(len(proposals), i))
-        rows["name"].extend([frame.name] * len(proposals))
+        rows["name"].extend([seq.records[i].name] * len(proposals))
         rows["boxes"].append(proposals.boxes_xyxy_px)
         rows["score"].append(proposals.scores)
         if seq.has_annotations:
-            rows["gt"].append(gt_instances(proposals.boxes_xyxy_px, frame.boxes))
-            h, c = covered(proposals.boxes_xyxy_px, frame.boxes)
+            truth = seq.boxes(i)
+            rows["gt"].append(gt_instances(proposals.boxes_xyxy_px, truth))
+            h, c = covered(proposals.boxes_xyxy_px, truth)
             hit, counted = hit + h, counted + c
         else:
             rows["gt"].append(np.full(len(proposals), NO_ANNOTATIONS))
         if progress:
             progress("propose", i + 1, len(seq))
+    seconds = time.perf_counter() - started
     empty = [np.zeros(0, np.int64)]
     table = ProposalTable(
         frame=np.concatenate(rows["frame"] or empty).astype(np.int64),

@@ -216,7 +216,7 @@ def run(
     redo = set(names[names.index(from_stage) :]) if from_stage else set()
     record = read_stages(out)
     keys: dict[str, str] = {}
-    dumped = config.model_dump(mode="json")
+    dumped = keyed_config(config)
     for stage in stages:
         keys[stage.name] = stage_key(stage, dumped, paths, keys)
     mine = [s for s in stages if only is None or s.name in only]
@@ -336,7 +336,10 @@ def _run_beside(send, stages, out, sequences, config, resumes, parent: int) -> N
     import sys
     import traceback
 
+    from perception.frame_pool import share_cores
+
     _die_with_parent(parent)
+    share_cores(1)  # the stage it runs beside has the other core
     # The parent's progress display owns the redirected streams: write past it.
     sys.stdout, sys.stderr = sys.__stdout__, sys.__stderr__
     for stage, resume in zip(stages, resumes):
@@ -367,6 +370,19 @@ def _die_with_parent(parent: int) -> None:
         return
     if os.getppid() != parent:  # the parent died before the call
         os._exit(1)
+
+
+# Fields that change how fast a stage runs, never what it writes: no stage's key holds them.
+SPEED_ONLY = ("perception.proposals.workers",)
+
+
+def keyed_config(config: SsodConfig) -> dict:
+    """``config`` dumped without the ``SPEED_ONLY`` fields, for ``stage_key``."""
+    dumped = config.model_dump(mode="json")
+    for dotted in SPEED_ONLY:
+        *sections, name = dotted.split(".")
+        lookup(dumped, ".".join(sections)).pop(name, None)
+    return dumped
 
 
 def stage_key(stage: Stage, dumped: dict, sequences: dict, keys: dict[str, str]) -> str:

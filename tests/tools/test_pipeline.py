@@ -46,6 +46,11 @@ def test_a_rerun_skips_what_is_up_to_date_and_redoes_what_changed(first_run, sso
     assert set(_statuses(stdout).values()) == {"up to date"}
     assert "headline" in stdout and "SSOD-Dist" in stdout
     assert (run / "metrics.json").read_bytes() == metrics
+    # How many processes propose changes how fast, not what: nothing reruns.
+    faster = root / "faster.yaml"
+    faster.write_text(QUICK.replace("perception:\n", "perception:\n  proposals: {workers: 3}\n"))
+    code, stdout, err = ssod("-c", faster, *args[2:])
+    assert code == 0 and set(_statuses(stdout).values()) == {"up to date"}, err
     # A new bandwidth redoes discovery and what reads its clusters, nothing before it.
     changed = root / "changed.yaml"
     changed.write_text(QUICK.replace("bandwidth: 0.02", "bandwidth: 0.03"))

@@ -1,0 +1,31 @@
+import dataclasses
+
+import numpy as np
+
+from mapping.readers import open_sequence
+from perception import frame_pool
+from perception.frame_pool import pool_workers, proposed_frames, share_cores
+from perception.geometric import GeometricProposals
+
+
+def test_worker_processes_propose_what_one_process_does(perception_world, monkeypatch):
+    seq = open_sequence(perception_world / "grid_1")
+    seq = dataclasses.replace(seq, records=seq.records[:5])
+    monkeypatch.setattr(frame_pool, "POOL_LEAST_FRAMES", 2)  # a pool even for five frames
+    source = GeometricProposals(width=160)
+    alone = list(proposed_frames(seq, source, workers=1))
+    pooled = list(proposed_frames(seq, source, workers=2))
+    assert len(pooled) == len(seq) and sum(len(p) for p in alone) > 0
+    for one, many in zip(alone, pooled, strict=True):
+        assert np.array_equal(one.boxes_xyxy_px, many.boxes_xyxy_px)
+        assert np.array_equal(one.scores, many.scores)
+
+
+def test_a_process_beside_others_proposes_with_its_share_of_the_cores(monkeypatch):
+    monkeypatch.setattr(frame_pool, "available_cores", lambda: 8)
+    monkeypatch.setattr(frame_pool, "_cores_shared", None)
+    assert pool_workers(0) == 8 and pool_workers(3) == 3
+    share_cores(1)
+    assert pool_workers(0) == 1 and pool_workers(3) == 3  # a count the config names stands
+    share_cores(16)
+    assert pool_workers(0) == 8
