@@ -9,9 +9,10 @@ position term that settles look-alikes; a pair counts only when its embeddings l
 
 Matching alone reads a look-alike elsewhere, or an object scan B did not discover, as a move.
 Scan B's depth settles it: an object of A whose points B's frames still see where they were
-(``place_evidence``) has stayed, whatever the match said (``stayed_in_place``), unless an
-object of B unlike it stands there now (``taken_places``, within the stay radius: homes
-swap objects between places).
+(``place_evidence``) has stayed, whatever the match said (``stayed_in_place``), unless
+something unlike it stands there now: an object of B (``taken_places``, within the stay
+radius: homes swap objects between places), or, where B never discovered the newcomer, B's
+proposals over the place, whose embeddings lie far from A's object (``looks_unlike``).
 """
 
 from __future__ import annotations
@@ -21,8 +22,19 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from mapping.geometry import project
+from mapping.geometry import box_iou, project
 from perception.association import DepthView, depth_under
+
+
+@dataclass(frozen=True)
+class PlaceEvidence:
+    """What scan B shows where an object of A stood: ``on`` / ``through`` point-views meeting a
+    surface there / seeing past it (``point_views``), and ``look_distances``, one a view, the
+    embedding distance from A's object to the proposal of B covering its place in that view."""
+
+    on: int
+    through: int
+    look_distances: tuple[float, ...] = ()
 
 
 @dataclass(frozen=True)
@@ -129,16 +141,23 @@ def _distances(emb_a, cen_a, emb_b, cen_b) -> tuple[np.ndarray, np.ndarray]:
 
 
 def stayed_in_place(
-    found: list[Change], evidence: dict[int, tuple[int, int]], share: float, least: int
+    found: list[Change],
+    evidence: dict[int, PlaceEvidence],
+    share: float,
+    least: int,
+    look_least: int = 0,
+    look_distance: float = 1.2,
 ) -> list[Change]:
-    """``found`` with each object of A that scan B still sees in its place (``evidence``: A's
-    index -> ``place_evidence``; at least ``least`` point-views, ``share`` of them on a
-    surface) marked ``stayed``; the B object it had been matched to becomes ``new``."""
+    """``found`` with each object of A that scan B still sees in its place (``evidence`` by A's
+    index: at least ``least`` point-views, ``share`` of them on a surface, and what covers the
+    place not ``looks_unlike`` it) marked ``stayed``; the B object it had been matched to
+    becomes ``new``."""
     kept: list[Change] = []
     freed: list[int] = []
     for c in found:
-        on, through = evidence.get(c.a, (0, 0))
-        there = on + through >= least and on >= share * (on + through)
+        seen = evidence.get(c.a, PlaceEvidence(0, 0))
+        there = seen.on + seen.through >= least and seen.on >= share * (seen.on + seen.through)
+        there = there and not looks_unlike(seen, look_least, look_distance)
         if c.status in ("moved", "missing") and there:
             kept.append(Change(c.a, None, "stayed", None))
             if c.b is not None:
@@ -146,6 +165,24 @@ def stayed_in_place(
         else:
             kept.append(c)
     return kept + [Change(None, j, "new", None) for j in freed]
+
+
+def looks_unlike(seen: PlaceEvidence, least: int, distance: float) -> bool:
+    """Whether B's proposals over the place show something else: in at least ``least`` views
+    (0: never asked), at a median embedding distance beyond ``distance``."""
+    looks = seen.look_distances
+    return 0 < least <= len(looks) and float(np.median(looks)) > distance
+
+
+def covering_box(uv_px: np.ndarray, boxes_xyxy_px: np.ndarray, min_iou: float) -> int | None:
+    """Which of the (K,4) ``boxes_xyxy_px`` covers the pixels (M,2) ``uv_px`` best, with IoU
+    at least ``min_iou`` against their bounding box; None where none does."""
+    if not len(uv_px) or not len(boxes_xyxy_px):
+        return None
+    spanned = np.r_[uv_px.min(axis=0), uv_px.max(axis=0) + 1.0]
+    iou = box_iou(spanned[None], np.asarray(boxes_xyxy_px, np.float64))[0]
+    best = int(np.argmax(iou))
+    return best if iou[best] >= min_iou else None
 
 
 def moved_scores(reported: dict[int, str], truly_moved: set[int], present: set[int]) -> dict:

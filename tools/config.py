@@ -618,6 +618,27 @@ class ObjectMapConfig(Section):
     moved_place_tolerance_m: float = Field(
         0.04, gt=0, description="ssod moved: depth within this (plus 2 % of it) meets a point (m)."
     )
+    moved_look_least: int = Field(
+        3,
+        ge=0,
+        description="ssod moved: an object B's depth still meets stayed only unless, in this many"
+        " views or more, B's proposals over its place lie (median) farther than"
+        " moved_look_distance from its embedding: something else stands there (0 = depth alone).",
+    )
+    moved_look_distance: float = Field(
+        1.2,
+        gt=0,
+        le=2,
+        description="ssod moved: embedding distance beyond which what covers an object's place"
+        " in B is something else (unit vectors: 1.41 is orthogonal).",
+    )
+    moved_look_iou: float = Field(
+        0.5,
+        gt=0,
+        le=1,
+        description="ssod moved: least IoU of a proposal of B with the box of an object's points"
+        " seen in place, for that proposal to show what stands there.",
+    )
 
 
 class SsodConfig(Section):

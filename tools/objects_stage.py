@@ -25,7 +25,9 @@ import numpy as np
 
 from discovery.evaluation import discovery_scores
 from discovery.moved import (
+    PlaceEvidence,
     changes,
+    covering_box,
     moved_scores,
     point_views,
     stayed_in_place,
@@ -42,7 +44,7 @@ from discovery.objectmap import (
 from mapping import imageio
 from mapping.annotations import read_instance_boxes
 from mapping.errors import InputError
-from mapping.geometry import inverse, transform_points
+from mapping.geometry import inverse, project, transform_points
 from mapping.sequence import Sequence
 from perception.table import EMBEDDINGS, PROPOSALS, ProposalTable
 from tools.config import ObjectMapConfig, SsodConfig
@@ -55,6 +57,7 @@ Progress = Callable[..., None]
 OBJECTS = "objects.json"
 MOVED = "moved.json"
 PLACE_POINTS = 400  # an object's points tested in scan B's depth: enough to outvote noise
+LOOK_POINTS = 20  # of them met in one view of B, for a proposal there to show what stands there
 PALETTE = np.array(
     [[230, 25, 75], [60, 180, 75], [255, 225, 25], [0, 130, 200], [245, 130, 48],
      [145, 30, 180], [70, 240, 240], [240, 50, 230], [210, 245, 60], [250, 190, 212],
@@ -391,12 +394,13 @@ def moved(run_a: Path, run_b: Path, config: SsodConfig) -> dict:
         taken = taken_places(emb[0], cen_a, emb[1], cen_b, cfg.moved_stay_radius_m,
                              cfg.moved_max_embedding_distance)  # fmt: skip
         asked = [c.a for c in found if c.status in ("moved", "missing") and c.a not in taken]
-        evidence = place_evidences(run_b, points_a, asked, T_A_B, config)
-        found = stayed_in_place(found, evidence, cfg.moved_place_share, cfg.moved_place_least)
+        evidence = place_evidences(run_b, points_a, asked, T_A_B, config, emb[0])
+        found = stayed_in_place(found, evidence, cfg.moved_place_share, cfg.moved_place_least,
+                                cfg.moved_look_least, cfg.moved_look_distance)  # fmt: skip
     rows = [{"object_a": c.a, "object_b": c.b, "status": c.status, "distance_m": c.distance_m,
              "label": _label(a, c.a) or _label(b, c.b),
-             "place_views": dict(zip(("on", "through"), evidence[c.a])) if c.a in evidence
-             else None} for c in found]  # fmt: skip
+             "place_views": _place_views(evidence[c.a]) if c.a in evidence else None}
+            for c in found]  # fmt: skip
     counts = {s: sum(r["status"] == s for r in rows) for s in ("stayed", "moved", "missing", "new")}
     record = {"run_a": str(run_a), "run_b": str(run_b), "T_A_B": T_A_B.tolist(),
               "counts": counts, "changes": rows}  # fmt: skip
@@ -419,12 +423,14 @@ def moved(run_a: Path, run_b: Path, config: SsodConfig) -> dict:
 
 def place_evidences(
     run_b: Path, points_a: dict[int, np.ndarray], asked: list[int], T_A_B: np.ndarray,
-    config: SsodConfig,
-) -> dict[int, tuple[int, int]]:  # fmt: skip
-    """For each of A's objects ``asked``: ``place_evidence`` of its points (``points_a``, at
-    most ``PLACE_POINTS`` of them) in scan B's frames, by B's poses, one frame in memory at a
-    time and every object's points projected at once; {} with a warning where B's frames or
-    poses cannot be had (matching alone decides then)."""
+    config: SsodConfig, embeddings_a: np.ndarray | None = None,
+) -> dict[int, PlaceEvidence]:  # fmt: skip
+    """For each of A's objects ``asked``: what scan B shows at its place (``PlaceEvidence``)
+    from its points (``points_a``, at most ``PLACE_POINTS`` of them) in B's frames, by B's
+    poses, one frame in memory at a time and every object's points projected at once; with
+    ``embeddings_a`` (A's objects' embeddings, by index), also how B's proposals over the
+    place look. {} with a warning where B's frames or poses cannot be had (matching alone
+    decides then)."""
     cfg = config.objects
     if not asked:
         return {}
@@ -434,17 +440,39 @@ def place_evidences(
     except InputError as err:
         warnings.warn(f"{err}: what moved is judged by matching alone", stacklevel=2)
         return {}
+    looking = embeddings_a is not None and cfg.moved_look_least > 0
+    if looking:
+        table = ProposalTable.read(run_b / PROPOSALS, len(seq))
+        vectors = read_embeddings(run_b / EMBEDDINGS, len(table))
     sampled = [points_a[i][:: max(1, -(-len(points_a[i]) // PLACE_POINTS))] for i in asked]
     owner = np.repeat(np.arange(len(asked)), [len(p) for p in sampled])
     points = transform_points(inverse(T_A_B), np.concatenate(sampled).reshape(-1, 3))
     on, through = np.zeros(len(asked), np.int64), np.zeros(len(asked), np.int64)
-    for view in iter_depth_views(seq, poses, cfg.depth_width):
+    looks: list[list[float]] = [[] for _ in asked]
+    for f, view in enumerate(iter_depth_views(seq, poses, cfg.depth_width)):
         if view.T_world_cam is None or not len(points):
             continue
         hit, past = point_views(points, view, cfg.moved_place_tolerance_m)
-        on += np.bincount(owner[hit], minlength=len(asked))
+        counts = np.bincount(owner[hit], minlength=len(asked))
+        on += counts
         through += np.bincount(owner[past], minlength=len(asked))
-    return {i: (int(on[n]), int(through[n])) for n, i in enumerate(asked)}
+        if looking and (counts >= LOOK_POINTS).any():
+            uv_px = project(view.intrinsics.K, view.T_world_cam, points)[0] * view.scale
+            ids = table.ids_of(f)
+            for n in np.flatnonzero(counts >= LOOK_POINTS):
+                k = covering_box(uv_px[hit & (owner == n)], table.boxes_xyxy_px[ids],
+                                 cfg.moved_look_iou)  # fmt: skip
+                if k is not None:
+                    gap = np.linalg.norm(vectors[ids[k]] - embeddings_a[asked[n]])
+                    looks[n].append(round(float(gap), 4))
+    return {i: PlaceEvidence(int(on[n]), int(through[n]), tuple(looks[n]))
+            for n, i in enumerate(asked)}  # fmt: skip
+
+
+def _place_views(seen: PlaceEvidence) -> dict:
+    looks = seen.look_distances
+    return {"on": seen.on, "through": seen.through, "looks": len(looks),
+            "look_distance": round(float(np.median(looks)), 4) if looks else None}  # fmt: skip
 
 
 def _object_points(run: Path, record: dict) -> np.ndarray:

@@ -6,7 +6,10 @@ import numpy as np
 
 from discovery.moved import (
     Change,
+    PlaceEvidence,
     changes,
+    covering_box,
+    looks_unlike,
     moved_scores,
     place_evidence,
     stayed_in_place,
@@ -71,7 +74,8 @@ def test_place_evidence_meets_a_surface_sees_through_an_empty_place_and_ignores_
 def test_an_object_still_seen_in_place_stayed_and_its_look_alike_is_new():
     found = [Change(0, 1, "moved", 0.6), Change(1, None, "missing", None),
              Change(2, 0, "moved", 1.5), Change(3, None, "missing", None)]  # fmt: skip
-    evidence = {0: (90, 10), 1: (60, 40), 2: (5, 95), 3: (10, 0)}
+    evidence = {0: PlaceEvidence(90, 10), 1: PlaceEvidence(60, 40), 2: PlaceEvidence(5, 95),
+                3: PlaceEvidence(10, 0)}  # fmt: skip
     out = stayed_in_place(found, evidence, share=0.5, least=50)
     assert [(c.a, c.b, c.status) for c in out] == [
         (0, None, "stayed"), (1, None, "stayed"), (2, 0, "moved"), (3, None, "missing"),
@@ -88,3 +92,29 @@ def test_a_place_an_unlike_object_holds_is_taken():
     cen_b = cen_a + [0.05, 0, 0]
     assert taken_places(emb_a, cen_a, emb_b, cen_b, 0.1, 0.8) == {0}
     assert taken_places(emb_a, cen_a, emb_b, cen_b + [0.2, 0, 0], 0.1, 0.8) == set()
+
+
+def test_a_place_still_filled_by_something_unlike_the_object_is_no_stay():
+    found = [Change(0, 1, "moved", 0.6), Change(1, None, "missing", None),
+             Change(2, None, "missing", None)]  # fmt: skip
+    evidence = {
+        0: PlaceEvidence(90, 10, (1.5, 1.4, 0.2, 1.6)),  # another object, proposed in B
+        1: PlaceEvidence(90, 10, (0.1, 0.2, 1.5)),  # itself, seen again
+        2: PlaceEvidence(90, 10, (1.5, 1.6)),  # too few looks to say
+    }
+    out = stayed_in_place(found, evidence, 0.5, 50, look_least=3, look_distance=1.2)
+    assert [(c.a, c.b, c.status) for c in out] == [
+        (0, 1, "moved"), (1, None, "stayed"), (2, None, "stayed"),
+    ]  # fmt: skip
+    # Without the appearance check, depth alone decides.
+    assert not looks_unlike(evidence[0], 0, 1.2)
+    assert [c.status for c in stayed_in_place(found, evidence, 0.5, 50)][:3] == ["stayed"] * 3
+
+
+def test_the_covering_box_is_the_best_overlap_above_the_threshold():
+    uv = np.array([[10.0, 20.0], [29.0, 39.0]])  # spans the box 10..30 x 20..40
+    boxes = np.array([[0, 0, 5, 5], [12, 22, 30, 40], [10, 20, 30, 40]], float)
+    assert covering_box(uv, boxes, 0.5) == 2
+    assert covering_box(uv, boxes[:2], 0.5) == 1  # IoU 0.81
+    assert covering_box(uv, boxes[:2], 0.9) is None
+    assert covering_box(uv, boxes[:0], 0.5) is None

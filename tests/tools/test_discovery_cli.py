@@ -163,6 +163,10 @@ def test_moved_matches_the_two_object_maps(ssod, discovered):
     a = json.loads((root / "g1" / "objects.json").read_text())["objects"]
     assert sum(c["object_a"] is not None for c in record["changes"]) == len(a)
     assert np.allclose(record["T_A_B"], np.eye(4))  # both runs on ground-truth poses
+    checked = [c["place_views"] for c in record["changes"] if c["place_views"] is not None]
+    for seen in checked:
+        assert set(seen) == {"on", "through", "looks", "look_distance"}
+        assert (seen["look_distance"] is None) == (seen["looks"] == 0)
     assert (root / "g2" / "moved_map.ply").stat().st_size > 0
     m = json.loads((root / "g2" / "metrics.json").read_text())["moved"]
     assert sum(m[s] for s in ("stayed", "moved", "missing")) == len(a)
