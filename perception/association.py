@@ -118,6 +118,13 @@ class BoxPoints:
         projecting a frame's boxes into each of its partners moves these alone."""
         return np.unique(self.index, return_inverse=True)
 
+    @cached_property
+    def runs(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """((n,) points each box holds, (len(index),) the box of each entry of ``index``, the
+        first entry of each box that holds any): the reductions over boxes' runs."""
+        counts = np.diff(self.starts)
+        return counts, np.repeat(np.arange(len(self)), counts), self.starts[:-1][counts > 0]
+
     def centres_m(self) -> np.ndarray:
         """(n, 3) camera-frame median of each box's points (m), NaN rows for a box without any.
 
@@ -169,26 +176,19 @@ def projected_boxes(
     u_full = (u + 0.5) * s
     v_full = (v + 0.5) * s
     ok = keep[gathered]
-    counts = np.diff(points.starts)
-    box_of = np.repeat(np.arange(n), counts)
+    counts, box_of, firsts = points.runs
     kept = np.bincount(box_of, weights=ok, minlength=n)
     exists = (kept > 0) & (kept >= min_visible * np.maximum(counts, 1))
     with np.errstate(invalid="ignore", divide="ignore"):
         depth = np.bincount(box_of, weights=np.where(ok, z[gathered], 0.0), minlength=n) / kept
-    big = np.inf
     holding = counts > 0
-    firsts = points.starts[:-1][holding]
-    for col, values, reduce in (
-        (0, u_full, np.minimum),
-        (1, v_full, np.minimum),
-        (2, u_full, np.maximum),
-        (3, v_full, np.maximum),
-    ):
-        fill = big if reduce is np.minimum else -big
-        picked = np.where(ok, values[gathered], fill)
-        out = np.full(n, fill)
-        out[holding] = reduce.reduceat(picked, firsts)
-        boxes[:, col] = out + (-0.5 * s if reduce is np.minimum else 0.5 * s)
+    per_entry = (u_full[gathered], v_full[gathered])
+    for cols, reduce, fill, edge in ((0, np.minimum, np.inf, -0.5 * s),
+                                     (2, np.maximum, -np.inf, 0.5 * s)):  # fmt: skip
+        for col, values in enumerate(per_entry, cols):
+            out = np.full(n, fill)
+            out[holding] = reduce.reduceat(np.where(ok, values, fill), firsts)
+            boxes[:, col] = out + edge
     W, H = view_l.intrinsics.width * s, view_l.intrinsics.height * s
     boxes[:, 0::2] = np.clip(boxes[:, 0::2], 0, W)
     boxes[:, 1::2] = np.clip(boxes[:, 1::2], 0, H)
