@@ -111,6 +111,7 @@ def test_the_quick_form_runs_the_first_house_through_the_pipeline(quick_bench):
     assert set(bench.RUN_FIGURES) <= set(house)
     assert [t for t, _, _ in house["association_paper_sweep"]] == list(bench.PAPER_SWEEP)
     assert house["objects_count_gt"] >= 0 and house["stage_seconds_fewshot"] > 0
+    assert house["proposals_fps_alone"] > 0 and "proposals_fps_alone" in bench.TARGETS
     assert (out.parent / "houses" / "3" / "run_gtposes" / "objects.json").is_file()
     summary = results["summary"]
     assert "map_ate_pct_path" not in summary and summary["suite_minutes_quick"]["met"] is True
