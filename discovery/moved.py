@@ -174,12 +174,15 @@ def looks_unlike(seen: PlaceEvidence, least: int, distance: float) -> bool:
     return 0 < least <= len(looks) and float(np.median(looks)) > distance
 
 
-def covering_box(uv_px: np.ndarray, boxes_xyxy_px: np.ndarray, min_iou: float) -> int | None:
-    """Which of the (K,4) ``boxes_xyxy_px`` covers the pixels (M,2) ``uv_px`` best, with IoU
-    at least ``min_iou`` against their bounding box; None where none does."""
-    if not len(uv_px) or not len(boxes_xyxy_px):
+def covering_box(
+    uv: np.ndarray, scale: float, boxes_xyxy_px: np.ndarray, min_iou: float
+) -> int | None:
+    """Which of the (K,4) full-size ``boxes_xyxy_px`` covers the (M,2) downscaled pixels
+    ``uv`` (each ``scale`` full-size pixels wide) best, with IoU at least ``min_iou`` against
+    the full-size box they span; None where none does."""
+    if not len(uv) or not len(boxes_xyxy_px):
         return None
-    spanned = np.r_[uv_px.min(axis=0), uv_px.max(axis=0) + 1.0]
+    spanned = np.r_[uv.min(axis=0), uv.max(axis=0) + 1.0] * scale
     iou = box_iou(spanned[None], np.asarray(boxes_xyxy_px, np.float64))[0]
     best = int(np.argmax(iou))
     return best if iou[best] >= min_iou else None

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import multiprocessing
 from collections.abc import Iterator
+from concurrent.futures import ProcessPoolExecutor
 
 from mapping.sequence import Sequence
 from perception.proposals import Proposals, ProposalSource
@@ -28,37 +29,51 @@ _cores_shared: int | None = None
 
 def share_cores(count: int | None) -> None:
     """This process runs beside other work on ``count`` of the machine's cores (None: it has
-    them all): ``pool_workers(0)`` gives no more."""
+    them all): ``pool_workers`` gives no more."""
     global _cores_shared
     _cores_shared = count
 
 
+def shared_cores() -> int | None:
+    """The count ``share_cores`` last set (None: every core)."""
+    return _cores_shared
+
+
 def pool_workers(configured: int) -> int:
-    """The processes to propose with: ``configured``, or where that is 0 every core this
-    process may run on, less where it shares them (``share_cores``)."""
-    if configured:
-        return configured
-    return max(1, min(available_cores(), _cores_shared or available_cores()))
+    """The processes to propose with: ``configured`` (0: every core this process may run
+    on), never more than the cores it shares (``share_cores``)."""
+    cores = available_cores()
+    wanted = configured or cores
+    return max(1, min(wanted, _cores_shared or wanted))
 
 
 def proposed_frames(seq: Sequence, source: ProposalSource, workers: int) -> Iterator[Proposals]:
     """The proposals of every frame in order, made by ``workers`` processes where the source
-    allows it (``source.per_frame``) and the sequence is long enough, else in this process."""
-    if workers <= 1 or len(seq) < POOL_LEAST_FRAMES or not source.per_frame:
+    allows it (``source.per_frame``), the sequence is long enough and this process may have
+    children (a daemonic one may not), else in this process. A worker that dies raises
+    ``BrokenProcessPool`` here rather than leaving its frames unanswered."""
+    alone = workers <= 1 or len(seq) < POOL_LEAST_FRAMES or not source.per_frame
+    if alone or multiprocessing.current_process().daemon:
         for i in range(len(seq)):
             yield source.propose(seq.frame(i))
         return
     context = multiprocessing.get_context("spawn")
-    with context.Pool(workers, initializer=_adopt, initargs=(seq, source)) as pool:
-        yield from pool.imap(_worker_proposals, range(len(seq)), CHUNK_FRAMES)
+    pool = ProcessPoolExecutor(workers, context, initializer=_adopt, initargs=(seq, source))
+    try:
+        yield from pool.map(_worker_proposals, range(len(seq)), chunksize=CHUNK_FRAMES)
+    finally:  # also when the caller stops early: frames not yet begun are dropped
+        pool.shutdown(wait=True, cancel_futures=True)
 
 
 def _adopt(seq: Sequence, source: ProposalSource) -> None:
+    import signal
+
     import cv2
 
     global _seq, _source
     _seq, _source = seq, source
     cv2.setNumThreads(1)  # one core per worker: the workers are the parallelism
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the parent's to handle
 
 
 def _worker_proposals(i: int) -> Proposals:

@@ -88,7 +88,7 @@ class GtProposals:
     """The annotated boxes as proposals (score 1): the upper bound for ablations."""
 
     name = "gt"
-    per_frame = False  # reading the boxes is all it does
+    per_frame = False  # reading the boxes costs less than starting a worker
 
     def __init__(self, max_count: int = 100) -> None:
         self.max_count = max_count

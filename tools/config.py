@@ -621,8 +621,8 @@ class ObjectMapConfig(Section):
     moved_look_least: int = Field(
         3,
         ge=0,
-        description="ssod moved: an object B's depth still meets stayed only unless, in this many"
-        " views or more, B's proposals over its place lie (median) farther than"
+        description="ssod moved: an object B's depth still meets in place has not stayed where,"
+        " in this many views or more, B's proposals over its place lie (median) farther than"
         " moved_look_distance from its embedding: something else stands there (0 = depth alone).",
     )
     moved_look_distance: float = Field(

@@ -442,8 +442,13 @@ def place_evidences(
         return {}
     looking = embeddings_a is not None and cfg.moved_look_least > 0
     if looking:
-        table = ProposalTable.read(run_b / PROPOSALS, len(seq))
-        vectors = read_embeddings(run_b / EMBEDDINGS, len(table))
+        try:
+            table = ProposalTable.read(run_b / PROPOSALS, len(seq))
+            vectors = read_embeddings(run_b / EMBEDDINGS, len(table))
+        except InputError as err:
+            warnings.warn(f"{err}: what moved is judged without looks at the places",
+                          stacklevel=2)  # fmt: skip
+            looking = False
     sampled = [points_a[i][:: max(1, -(-len(points_a[i]) // PLACE_POINTS))] for i in asked]
     owner = np.repeat(np.arange(len(asked)), [len(p) for p in sampled])
     points = transform_points(inverse(T_A_B), np.concatenate(sampled).reshape(-1, 3))
@@ -457,10 +462,10 @@ def place_evidences(
         on += counts
         through += np.bincount(owner[past], minlength=len(asked))
         if looking and (counts >= LOOK_POINTS).any():
-            uv_px = project(view.intrinsics.K, view.T_world_cam, points)[0] * view.scale
+            uv = project(view.intrinsics.K, view.T_world_cam, points)[0]
             ids = table.ids_of(f)
             for n in np.flatnonzero(counts >= LOOK_POINTS):
-                k = covering_box(uv_px[hit & (owner == n)], table.boxes_xyxy_px[ids],
+                k = covering_box(uv[hit & (owner == n)], view.scale, table.boxes_xyxy_px[ids],
                                  cfg.moved_look_iou)  # fmt: skip
                 if k is not None:
                     gap = np.linalg.norm(vectors[ids[k]] - embeddings_a[asked[n]])

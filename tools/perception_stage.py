@@ -186,8 +186,8 @@ def proposal_table(
     seq: Sequence, source: ProposalSource, progress: Progress | None = None, workers: int = 1
 ) -> tuple[ProposalTable, tuple[int, int, float]]:
     """(the proposals of every frame, by ``workers`` processes where the source allows it,
-    (annotated boxes a proposal covers, annotated boxes counted, seconds spent reading and
-    proposing))."""
+    (annotated boxes a proposal covers, annotated boxes counted, seconds the whole loop took:
+    reading, proposing, scoring against the annotations and a pool's start))."""
     rows = {k: [] for k in ("frame", "name", "boxes", "score", "gt")}
     hit = counted = 0
     started = time.perf_counter()

@@ -24,6 +24,7 @@ from pathlib import Path
 
 from mapping import imageio
 from mapping.errors import InputError
+from perception.frame_pool import share_cores, shared_cores
 from tools.config import SsodConfig
 from tools.runs import lookup
 
@@ -222,6 +223,7 @@ def run(
     mine = [s for s in stages if only is None or s.name in only]
     to_run = {s.name for s in mine if s.name in redo or not _fresh(s, out, record, keys)}
     done, beside_of, processes = [], {}, []
+    outer = shared_cores()  # a batch task's share of the cores, None for all
     try:
         for stage in mine:
             if stage.name not in to_run:
@@ -242,6 +244,7 @@ def run(
                     beside_of.update({s.name: processes[-1] for s in chain})
                 if progress:
                     progress(stage.name, 0, 1)
+                share_cores(_share_beside(outer, processes))
                 stage.run(out, sequences, config, resume, progress)
             if progress:
                 progress(stage.name, 1, 1)
@@ -251,6 +254,7 @@ def run(
                 now["started"].pop(stage.name, None)
             done.append((stage.name, "ran", seconds))
     finally:
+        share_cores(outer)
         for process in processes:
             process.stop()
     metrics = {"train": read_metrics(out)}
@@ -289,8 +293,9 @@ def _locked_record(out: Path) -> Iterator[dict]:
 
 # Stages of the test scan that run, in order, in a second process beside a training-scan
 # stage when they must run too (stage: the chain beside it). Pose estimation holds Open3D to
-# one thread (mapping.pose_threads) and proposals and the object map are mostly one thread of
-# Python: two such chains share the two cores.
+# one thread (mapping.pose_threads) and the object map is mostly one thread of Python: two such
+# chains share the two cores; proposals, in worker processes, take the cores left to their
+# process while the other chain runs (perception.frame_pool.share_cores).
 BESIDE = {"map": ("map_test", "propose_test"), "export": ("export_test",)}
 
 
@@ -326,20 +331,31 @@ class Beside:
             raise outcome
         return max(0.0, outcome - (time.perf_counter() - called))
 
+    def alive(self) -> bool:
+        return self._process.is_alive()
+
     def stop(self) -> None:
         if self._process.is_alive():
             self._process.kill()
         self._process.join()
 
 
+def _share_beside(outer: int | None, processes: list[Beside]) -> int | None:
+    """The cores a stage of this process may use: ``outer``'s (None: all), one fewer while a
+    chain runs beside it (it has one)."""
+    from perception.threads import available_cores
+
+    if not any(p.alive() for p in processes):
+        return outer
+    return max(1, (outer or available_cores()) - 1)
+
+
 def _run_beside(send, stages, out, sequences, config, resumes, parent: int) -> None:
     import sys
     import traceback
 
-    from perception.frame_pool import share_cores
-
     _die_with_parent(parent)
-    share_cores(1)  # the stage it runs beside has the other core
+    share_cores(1)  # one core for the chain; the stages beside it have the rest
     # The parent's progress display owns the redirected streams: write past it.
     sys.stdout, sys.stderr = sys.__stdout__, sys.__stderr__
     for stage, resume in zip(stages, resumes):

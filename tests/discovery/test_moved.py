@@ -112,9 +112,9 @@ def test_a_place_still_filled_by_something_unlike_the_object_is_no_stay():
 
 
 def test_the_covering_box_is_the_best_overlap_above_the_threshold():
-    uv = np.array([[10.0, 20.0], [29.0, 39.0]])  # spans the box 10..30 x 20..40
+    uv = np.array([[5.0, 10.0], [14.0, 19.0]])  # downscaled pixels 5..14 x 10..19, 2 px wide
     boxes = np.array([[0, 0, 5, 5], [12, 22, 30, 40], [10, 20, 30, 40]], float)
-    assert covering_box(uv, boxes, 0.5) == 2
-    assert covering_box(uv, boxes[:2], 0.5) == 1  # IoU 0.81
-    assert covering_box(uv, boxes[:2], 0.9) is None
-    assert covering_box(uv, boxes[:0], 0.5) is None
+    assert covering_box(uv, 2.0, boxes, 0.5) == 2  # spans the full-size box 10..30 x 20..40
+    assert covering_box(uv, 2.0, boxes[:2], 0.5) == 1  # IoU 0.81
+    assert covering_box(uv, 2.0, boxes[:2], 0.9) is None
+    assert covering_box(uv, 2.0, boxes[:0], 0.5) is None

@@ -1,4 +1,5 @@
 import dataclasses
+import multiprocessing
 
 import numpy as np
 
@@ -24,8 +25,17 @@ def test_worker_processes_propose_what_one_process_does(perception_world, monkey
 def test_a_process_beside_others_proposes_with_its_share_of_the_cores(monkeypatch):
     monkeypatch.setattr(frame_pool, "available_cores", lambda: 8)
     monkeypatch.setattr(frame_pool, "_cores_shared", None)
-    assert pool_workers(0) == 8 and pool_workers(3) == 3
+    assert pool_workers(0) == 8 and pool_workers(3) == 3 and pool_workers(12) == 12
     share_cores(1)
-    assert pool_workers(0) == 1 and pool_workers(3) == 3  # a count the config names stands
+    assert pool_workers(0) == 1 and pool_workers(3) == 1  # a named count is capped too
     share_cores(16)
-    assert pool_workers(0) == 8
+    assert pool_workers(0) == 8 and pool_workers(12) == 12
+
+
+def test_a_daemonic_process_proposes_alone(perception_world, monkeypatch):
+    # A daemonic process may not start children: it proposes in itself instead of failing.
+    seq = open_sequence(perception_world / "grid_1")
+    seq = dataclasses.replace(seq, records=seq.records[:3])
+    monkeypatch.setattr(frame_pool, "POOL_LEAST_FRAMES", 2)
+    monkeypatch.setattr(multiprocessing.current_process(), "daemon", True, raising=False)
+    assert len(list(proposed_frames(seq, GeometricProposals(width=160), workers=2))) == 3

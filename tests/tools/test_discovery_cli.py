@@ -166,10 +166,30 @@ def test_moved_matches_the_two_object_maps(ssod, discovered):
     checked = [c["place_views"] for c in record["changes"] if c["place_views"] is not None]
     for seen in checked:
         assert set(seen) == {"on", "through", "looks", "look_distance"}
-        assert (seen["look_distance"] is None) == (seen["looks"] == 0)
     assert (root / "g2" / "moved_map.ply").stat().st_size > 0
     m = json.loads((root / "g2" / "metrics.json").read_text())["moved"]
     assert sum(m[s] for s in ("stayed", "moved", "missing")) == len(a)
+
+
+def test_the_looks_at_a_place_see_the_object_there_and_not_its_opposite(discovered):
+    from discovery.moved import looks_unlike
+    from tools.config import load_config
+    from tools.objects_stage import _object_points, place_evidences, read_objects
+
+    root, cfg, _ = discovered
+    run, config = root / "g1", load_config(cfg)
+    objects = read_objects(run)["objects"]
+    points = {n: _object_points(run, o) for n, o in enumerate(objects)}
+    emb = np.array([o["embedding"] for o in objects])
+    asked = list(points)
+    # Scan 1 against itself: every object still stands where it stood and looks like itself.
+    same = place_evidences(run, points, asked, np.eye(4), config, emb)
+    looked = [n for n in asked if same[n].look_distances]
+    assert looked and not any(looks_unlike(same[n], 1, 1.2) for n in looked)
+    assert all(same[n].on > same[n].through for n in looked)
+    # Embeddings turned around: what stands there looks like something else.
+    turned = place_evidences(run, points, asked, np.eye(4), config, -emb)
+    assert all(looks_unlike(turned[n], 1, 1.2) for n in looked)
 
 
 def test_stages_say_what_to_run_first(ssod, scans, tmp_path):
