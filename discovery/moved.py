@@ -86,16 +86,17 @@ def changes(
 
 def point_views(
     points_m: np.ndarray, view: DepthView, tolerance_m: float = 0.04, tolerance_share: float = 0.02
-) -> tuple[np.ndarray, np.ndarray]:
-    """(on, through), each (N,) bool: which of the (N,3) ``points_m`` ``view`` (posed in the
-    points' frame) sees meet a measured surface within ``tolerance_m`` plus ``tolerance_share``
-    of the depth, and which it sees beyond. Points outside the view, or hidden behind a nearer
-    surface, are neither."""
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(on, through, uv): which of the (N,3) ``points_m`` ``view`` (posed in the points' frame)
+    sees meet a measured surface within ``tolerance_m`` plus ``tolerance_share`` of the depth,
+    and which it sees beyond, each (N,) bool, and where they project (N,2) in the view's
+    downscaled pixels. Points outside the view, or hidden behind a nearer surface, are
+    neither."""
     uv, z = project(view.intrinsics.K, view.T_world_cam, points_m)
     seen, measured = depth_under(view, uv[:, 0], uv[:, 1], z > 0.1)
     tolerance = tolerance_m + tolerance_share * z
     seen &= measured > 0
-    return seen & (np.abs(measured - z) <= tolerance), seen & (measured > z + tolerance)
+    return seen & (np.abs(measured - z) <= tolerance), seen & (measured > z + tolerance), uv
 
 
 def place_evidence(
@@ -111,7 +112,7 @@ def place_evidence(
     for view in views:
         if view.T_world_cam is None or not len(points_m):
             continue
-        hit, past = point_views(points_m, view, tolerance_m, tolerance_share)
+        hit, past, _ = point_views(points_m, view, tolerance_m, tolerance_share)
         on, through = on + int(hit.sum()), through + int(past.sum())
     return on, through
 

@@ -44,7 +44,7 @@ from discovery.objectmap import (
 from mapping import imageio
 from mapping.annotations import read_instance_boxes
 from mapping.errors import InputError
-from mapping.geometry import inverse, project, transform_points
+from mapping.geometry import inverse, transform_points
 from mapping.sequence import Sequence
 from perception.table import EMBEDDINGS, PROPOSALS, ProposalTable
 from tools.config import ObjectMapConfig, SsodConfig
@@ -457,12 +457,11 @@ def place_evidences(
     for f, view in enumerate(iter_depth_views(seq, poses, cfg.depth_width)):
         if view.T_world_cam is None or not len(points):
             continue
-        hit, past = point_views(points, view, cfg.moved_place_tolerance_m)
+        hit, past, uv = point_views(points, view, cfg.moved_place_tolerance_m)
         counts = np.bincount(owner[hit], minlength=len(asked))
         on += counts
         through += np.bincount(owner[past], minlength=len(asked))
         if looking and (counts >= LOOK_POINTS).any():
-            uv = project(view.intrinsics.K, view.T_world_cam, points)[0]
             ids = table.ids_of(f)
             for n in np.flatnonzero(counts >= LOOK_POINTS):
                 k = covering_box(uv[hit & (owner == n)], view.scale, table.boxes_xyxy_px[ids],

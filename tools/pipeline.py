@@ -25,6 +25,7 @@ from pathlib import Path
 from mapping import imageio
 from mapping.errors import InputError
 from perception.frame_pool import share_cores, shared_cores
+from perception.threads import available_cores
 from tools.config import SsodConfig
 from tools.runs import lookup
 
@@ -343,8 +344,6 @@ class Beside:
 def _share_beside(outer: int | None, processes: list[Beside]) -> int | None:
     """The cores a stage of this process may use: ``outer``'s (None: all), one fewer while a
     chain runs beside it (it has one)."""
-    from perception.threads import available_cores
-
     if not any(p.alive() for p in processes):
         return outer
     return max(1, (outer or available_cores()) - 1)
