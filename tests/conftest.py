@@ -80,3 +80,28 @@ def perception_world(tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("worlds") / "perception"
     generate_world(out, perception_synth_config())
     return out
+
+
+# pytest-xdist's workers (``-n auto`` in pyproject.toml): one per core this process may use, at
+# most four (each worker builds the session's worlds and first runs again).
+MOST_WORKERS = 4
+
+
+def pytest_xdist_auto_num_workers(config) -> int:
+    from perception.threads import available_cores
+
+    return min(available_cores(), MOST_WORKERS)
+
+
+def pytest_configure(config) -> None:
+    # Each worker keeps to a core of its own: the stages size their threads and processes by
+    # the cores they may use, and two workers each taking every core oversubscribe the machine
+    # (the Faster R-CNN test's training ran 6x slower so).
+    import os
+
+    worker = os.environ.get("PYTEST_XDIST_WORKER", "")
+    count = int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "1"))
+    if worker.startswith("gw") and count > 1 and hasattr(os, "sched_setaffinity"):
+        cores = sorted(os.sched_getaffinity(0))
+        if len(cores) >= count:
+            os.sched_setaffinity(0, {cores[int(worker[2:]) % len(cores)]})
