@@ -81,42 +81,46 @@ _PAIR_FIELDS = ("a", "b", "frame_a", "frame_b", "iou")
 class BoxPoints:
     """The depth points inside each proposal of one frame, kept as one ragged index array.
 
-    ``points`` (M,3) camera-frame points of the frame's valid downscaled depth; for box ``i``
-    its points are ``points[index[starts[i]:starts[i+1]]]``.
+    ``points`` (M,3) camera-frame points of the frame's valid downscaled depth, in row-major
+    pixel order; for box ``i`` its points are ``points[index[starts[i]:starts[i+1]]]``.
     """
 
     def __init__(self, view: DepthView, boxes_xyxy_px: np.ndarray, foreground_m: float | None):
-        v, u = np.nonzero(view.depth_m > 0)
-        self.points = backproject(view.depth_m, view.intrinsics.K)[v, u]
+        valid = view.depth_m > 0
+        self.points = backproject(view.depth_m, view.intrinsics.K)[valid]
         z = self.points[:, 2]
-        # Where each downscaled pixel's centre falls in full-size pixel coordinates.
-        u_full = (u + 0.5) * view.scale - 0.5
-        v_full = (v + 0.5) * view.scale - 0.5
+        # Each valid pixel's point id; a box's points are the valid pixels of its rectangle.
+        ids = np.full(valid.shape, -1, np.int64)
+        ids[valid] = np.arange(len(self.points))
+        boxes = np.asarray(boxes_xyxy_px, dtype=np.float64).reshape(-1, 4)
+        cols, rows = _pixel_ranges(boxes, view.scale, valid.shape)
         members = []
-        for x0, y0, x1, y1 in np.asarray(boxes_xyxy_px, dtype=np.float64).reshape(-1, 4):
-            inside = np.flatnonzero(
-                (u_full >= x0 - 0.5)
-                & (u_full < x1 - 0.5)
-                & (v_full >= y0 - 0.5)
-                & (v_full < y1 - 0.5)
-            )
-            if foreground_m is not None and len(inside):
-                front = np.percentile(z[inside], 10)
-                inside = inside[z[inside] <= front + foreground_m]
-            members.append(inside)
-        self.index = np.concatenate(members) if members else np.zeros(0, np.int64)
-        self.starts = np.cumsum([0] + [len(m) for m in members])
+        for (c0, c1), (r0, r1) in zip(cols, rows, strict=True):
+            inside = ids[r0:r1, c0:c1].ravel()
+            members.append(inside[inside >= 0])
+        counts = np.array([len(m) for m in members], np.int64)
+        index = np.concatenate(members) if members else np.zeros(0, np.int64)
+        if foreground_m is not None and len(index):
+            front = _tenth_percentiles(z[index], counts)
+            keep = z[index] <= np.repeat(front, counts) + foreground_m
+            index = index[keep]
+            counts = np.bincount(np.repeat(np.arange(len(counts)), counts)[keep],
+                                 minlength=len(counts))  # fmt: skip
+        self.index = index
+        self.starts = np.concatenate([[0], np.cumsum(counts)])
         # (n,) mean depth of each box's points (m), NaN for a box without any.
-        self.depth_m = np.array([z[m].mean() if len(m) else np.nan for m in members])
+        self.depth_m = np.array([z[self.index[a:b]].mean() if b > a else np.nan
+                                 for a, b in zip(self.starts[:-1], self.starts[1:])])  # fmt: skip
 
     def __len__(self) -> int:
         return len(self.starts) - 1
 
     @cached_property
     def compact(self) -> tuple[np.ndarray, np.ndarray]:
-        """(the points some box holds (M',) ids into ``points``, ``index`` into those):
-        projecting a frame's boxes into each of its partners moves these alone."""
-        return np.unique(self.index, return_inverse=True)
+        """(``index`` into the points some box holds, those points (3,M') one coordinate a
+        row): projecting a frame's boxes into each of its partners moves these alone."""
+        used, gathered = np.unique(self.index, return_inverse=True)
+        return gathered, np.ascontiguousarray(self.points[used].T)
 
     @cached_property
     def runs(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -135,6 +139,33 @@ class BoxPoints:
             if len(members):
                 out[i] = np.median(self.points[members], axis=0)
         return out
+
+
+def _pixel_ranges(boxes: np.ndarray, scale: float, shape: tuple[int, int]):
+    """Per box (n,4) in full-size pixel-edge coordinates, the [first, last) columns and rows
+    of the downscaled pixels whose centres, in full-size pixels, lie inside it."""
+    h, w = shape
+    u_full = (np.arange(w) + 0.5) * scale - 0.5
+    v_full = (np.arange(h) + 0.5) * scale - 0.5
+    cols = np.searchsorted(u_full, boxes[:, 0::2] - 0.5, side="left")
+    rows = np.searchsorted(v_full, boxes[:, 1::2] - 0.5, side="left")
+    return cols, rows
+
+
+def _tenth_percentiles(values: np.ndarray, counts: np.ndarray) -> np.ndarray:
+    """NumPy's ``percentile(run, 10)`` (linear) of each run of ``values`` (``counts`` long,
+    in order; NaN for an empty run; at least one value in all), from each run sorted."""
+    starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
+    ordered = np.concatenate([np.sort(run) for run in np.split(values, starts[1:])])
+    virtual = (counts - 1) * 0.1
+    below = np.floor(virtual)
+    gamma = virtual - below
+    last = np.maximum(starts + counts - 1, 0)
+    first = starts + below.astype(np.int64)
+    a, b = ordered[np.minimum(first, last)], ordered[np.minimum(first + 1, last)]
+    diff = b - a
+    out = np.where(gamma >= 0.5, b - diff * (1 - gamma), a + diff * gamma)
+    return np.where(counts > 0, out, np.nan)
 
 
 def projected_boxes(
@@ -157,38 +188,38 @@ def projected_boxes(
     exists = np.zeros(n, dtype=bool)
     if n == 0 or len(points.index) == 0:
         return boxes, exists, np.full(n, np.nan)
-    used, gathered = points.compact
-    cam = transform_points(inverse(view_l.T_world_cam) @ T_k, points.points[used])
+    gathered, used_xyz = points.compact
+    T = inverse(view_l.T_world_cam) @ T_k
+    x, y, z = T[:3, :3] @ used_xyz + T[:3, 3:]
     K = view_l.intrinsics.K
-    z = cam[:, 2]
     ahead = z > 1e-6
     zs = np.where(ahead, z, 1.0)
-    u = cam[:, 0] / zs * K[0, 0] + K[0, 2]  # in l's downscaled pixels
-    v = cam[:, 1] / zs * K[1, 1] + K[1, 2]
-    keep = ahead.copy()
+    u = x / zs * K[0, 0] + K[0, 2]  # in l's downscaled pixels
+    v = y / zs * K[1, 1] + K[1, 2]
+    keep = ahead
     if occlusion is not None:
         seen, measured = depth_under(view_l, u, v, ahead)
         hidden = seen & (measured > 0) & (measured < z - occlusion[0] - occlusion[1] * z)
         keep = seen & ~hidden
     s = view_l.scale
-    # Downscaled pixel centres to full-size pixel-edge coordinates; each point stands for a
-    # downscaled pixel, s full-size pixels wide, so the box reaches half of one past its centre.
-    u_full = (u + 0.5) * s
-    v_full = (v + 0.5) * s
     ok = keep[gathered]
     counts, box_of, firsts = points.runs
-    kept = np.bincount(box_of, weights=ok, minlength=n)
+    holding = counts > 0
+    kept = np.zeros(n)
+    kept[holding] = np.add.reduceat(ok, firsts, dtype=np.int64)
     exists = (kept > 0) & (kept >= min_visible * np.maximum(counts, 1))
     with np.errstate(invalid="ignore", divide="ignore"):
-        depth = np.bincount(box_of, weights=np.where(ok, z[gathered], 0.0), minlength=n) / kept
-    holding = counts > 0
-    per_entry = (u_full[gathered], v_full[gathered])
-    for cols, reduce, fill, edge in ((0, np.minimum, np.inf, -0.5 * s),
-                                     (2, np.maximum, -np.inf, 0.5 * s)):  # fmt: skip
-        for col, values in enumerate(per_entry, cols):
+        depth = np.bincount(box_of, weights=np.where(keep, z, 0.0)[gathered], minlength=n) / kept
+    # Downscaled pixel centres to full-size pixel-edge coordinates; each point stands for a
+    # downscaled pixel, s full-size pixels wide, so the box reaches half of one past its centre.
+    # Points not kept are NaN, which fmin and fmax pass over.
+    for col, centres in enumerate(((u + 0.5) * s, (v + 0.5) * s)):
+        per_entry = np.where(keep, centres, np.nan)[gathered]
+        for offset, reduce, fill, edge in ((0, np.fmin, np.inf, -0.5 * s),
+                                           (2, np.fmax, -np.inf, 0.5 * s)):  # fmt: skip
             out = np.full(n, fill)
-            out[holding] = reduce.reduceat(np.where(ok, values, fill), firsts)
-            boxes[:, col] = out + edge
+            out[holding] = reduce.reduceat(per_entry, firsts)
+            boxes[:, col + offset] = np.where(np.isnan(out), fill, out) + edge
     W, H = view_l.intrinsics.width * s, view_l.intrinsics.height * s
     boxes[:, 0::2] = np.clip(boxes[:, 0::2], 0, W)
     boxes[:, 1::2] = np.clip(boxes[:, 1::2], 0, H)
@@ -205,9 +236,10 @@ def depth_under(
     with np.errstate(invalid="ignore"):  # u, v of points not ahead may be NaN: never used
         iu, iv = np.round(u).astype(np.int64), np.round(v).astype(np.int64)
     seen = ahead & (iu >= 0) & (iu < w) & (iv >= 0) & (iv < h)
-    measured = np.zeros(len(seen), view.depth_m.dtype)
-    measured[seen] = view.depth_m[iv[seen], iu[seen]]
-    return seen, measured
+    # Read at a clipped pixel and zeroed where not seen: cheaper than selecting the seen ones.
+    flat = np.clip(iv, 0, h - 1) * w + np.clip(iu, 0, w - 1)
+    measured = np.where(seen, view.depth_m.ravel()[flat], 0)
+    return seen, measured.astype(view.depth_m.dtype, copy=False)
 
 
 def matched(iou: np.ndarray, min_iou: float, mutual: bool) -> tuple[np.ndarray, np.ndarray]:

@@ -1,6 +1,7 @@
 import numpy as np
 import pytest
 
+from mapping.frame import Intrinsics
 from mapping.geometry import box_iou, make_T
 from perception.association import (
     AssociationRule,
@@ -192,3 +193,43 @@ def test_projected_boxes_of_boxes_with_and_without_points():
     assert exists.tolist() == [True, False, True]
     np.testing.assert_allclose(projected[[0, 2]], boxes[[0, 2]] - [25, 0, 25, 0], atol=1e-6)
     np.testing.assert_allclose(depth[[0, 2]], 2.0)
+
+
+def test_box_points_are_the_pixels_whose_centres_lie_inside_each_box():
+    # Downscaled 4x: a pixel belongs to a box where its centre, in full-size pixels, lies in
+    # it; the front cut keeps what lies within foreground_m of the box's 10th depth percentile.
+    rng = np.random.default_rng(3)
+    depth = rng.uniform(1.0, 4.0, (30, 40)).astype(np.float32)
+    depth[rng.random(depth.shape) < 0.2] = 0.0
+    small = Intrinsics(width=40, height=30, fx=50.0, fy=50.0, cx=19.5, cy=14.5)
+    view = DepthView(depth, small, 4.0, np.eye(4))
+    xy = rng.uniform(-20, 150, (40, 2))
+    boxes = np.concatenate([xy, xy + rng.uniform(0, 60, (40, 2))], 1)
+    boxes[20:] = boxes[20:].round()  # edges on pixel centres: ties at the box's edges
+    boxes[0] = [8.0, 8.0, 8.0, 40.0]  # empty: no width
+    v, u = np.nonzero(depth > 0)
+    u_full, v_full, z = (u + 0.5) * 4 - 0.5, (v + 0.5) * 4 - 0.5, depth[v, u].astype(np.float64)
+    for foreground in (None, 0.3):
+        points = BoxPoints(view, boxes, foreground)
+        for i, (x0, y0, x1, y1) in enumerate(boxes):
+            inside = (u_full >= x0 - 0.5) & (u_full < x1 - 0.5)
+            want = np.flatnonzero(inside & (v_full >= y0 - 0.5) & (v_full < y1 - 0.5))
+            if foreground is not None and len(want):
+                want = want[z[want] <= np.percentile(z[want], 10) + foreground]
+            got = points.index[points.starts[i] : points.starts[i + 1]]
+            assert np.array_equal(got, want)
+            mean = z[want].mean() if len(want) else np.nan
+            assert np.array_equal(points.depth_m[i], mean, equal_nan=True)
+    assert len(BoxPoints(view, boxes, 0.3).index) > 100
+
+
+def test_tenth_percentiles_of_runs_are_numpys_to_the_bit():
+    from perception.association import _tenth_percentiles
+
+    rng = np.random.default_rng(5)
+    counts = np.concatenate([np.arange(200), rng.integers(200, 2000, 20)])
+    values = rng.uniform(0.5, 6.0, counts.sum())
+    got = _tenth_percentiles(values, counts)
+    runs = np.split(values, np.cumsum(counts)[:-1])
+    want = [np.percentile(run, 10) if len(run) else np.nan for run in runs]
+    assert np.array_equal(got, want, equal_nan=True)
