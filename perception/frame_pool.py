@@ -1,7 +1,7 @@
 """A sequence's frames proposed in several processes at once.
 
-A geometric frame's proposals depend on that frame alone (its RANSAC is seeded per frame, and
-each process has its own Open3D generator), so worker processes give the table one process
+A geometric frame's proposals depend on that frame alone (its RANSAC draws from a generator
+seeded for the frame), so worker processes give the table one process
 gives, byte for byte, in frame order. Workers are spawned, not forked: the parent may hold
 OpenMP and torch thread pools a forked child could deadlock on.
 """

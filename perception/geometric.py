@@ -15,7 +15,6 @@ import numpy as np
 from mapping.camera import downscaled_depth
 from mapping.frame import Frame
 from mapping.geometry import backproject, min_box_size_px
-from mapping.threads import open3d_threads
 from perception.proposals import Proposals, finished
 
 
@@ -34,6 +33,7 @@ class GeometricProposals:
         plane_min_extent_m: float = 0.5,
         max_planes: int = 6,
         ransac_iterations: int = 60,
+        ransac_points: int = 4000,
         jump_ratios: tuple[float, ...] = (0.01, 0.03),
         crease_deg: float | None = 40.0,
         merge_px: int = 0,
@@ -49,6 +49,7 @@ class GeometricProposals:
         self.plane_min_extent_m = plane_min_extent_m
         self.max_planes = max_planes
         self.ransac_iterations = ransac_iterations
+        self.ransac_points = ransac_points
         self.jump_ratios = tuple(jump_ratios)
         self.crease_deg = crease_deg
         self.merge_px = merge_px
@@ -93,29 +94,19 @@ class GeometricProposals:
 
     def structure(self, points: np.ndarray, valid: np.ndarray) -> np.ndarray:
         """HxW mask of the pixels on large planes (floor, walls, table tops)."""
-        import open3d as o3d
-
         h, w = valid.shape
         flat = np.flatnonzero(valid)
         mask = np.zeros(h * w, dtype=bool)
         if len(flat) < 3:
             return mask.reshape(h, w)
-        o3d.utility.random.seed(self.seed)
+        rng = np.random.default_rng(self.seed)  # per frame: a frame's planes its own
         cloud = points.reshape(-1, 3)[flat]
         remaining = np.arange(len(flat))
         least = max(3, int(self.plane_min_share * len(flat)))
         for _ in range(self.max_planes):
             if len(remaining) < least:
                 break
-            # Built from the array, not Open3D's select_by_index: the same cloud, point for
-            # point, in a twentieth of the time (its index conversion dominated a frame).
-            part = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(cloud[remaining]))
-            # Threads would draw RANSAC's samples from the seeded generator in any order.
-            with open3d_threads(1):
-                _, inliers = part.segment_plane(
-                    self.plane_distance_m, 3, self.ransac_iterations, probability=0.9999
-                )
-            inliers = np.asarray(inliers, dtype=np.int64)
+            inliers = self.plane_inliers(cloud[remaining], rng)
             if len(inliers) < least:
                 break
             chosen = remaining[inliers]
@@ -123,6 +114,35 @@ class GeometricProposals:
                 mask[flat[chosen]] = True
             remaining = np.delete(remaining, inliers)
         return mask.reshape(h, w)
+
+    def plane_inliers(self, points: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        """Ids into ``points`` (N,3) of the best RANSAC plane's inliers.
+
+        Each of ``ransac_iterations`` planes through three drawn points is scored on at most
+        ``ransac_points`` of them, evenly spread: its inliers' count, then their RMS distance,
+        as Open3D's ``segment_plane`` ranks them. The count in a few thousand points ranks
+        planes as all of them do, and the planes are scored at once (one product), where
+        Open3D scores every point one plane at a time; the winner's inliers are then taken
+        from all the points, in its own band (Open3D returns the winner's least-squares
+        refit, whose band, tried, took up to 13 % more points into a plane and left 10-15 %
+        fewer proposals on tuning worlds 13 and 14).
+        """
+        sample = points[:: -(-len(points) // self.ransac_points)]
+        a, b, c = sample[rng.integers(0, len(sample), (3, self.ransac_iterations))]
+        normals = np.cross(b - a, c - a)
+        norms = np.linalg.norm(normals, axis=1)
+        drawn = norms > 1e-12  # three distinct points not on a line
+        if not drawn.any():
+            return np.zeros(0, np.int64)
+        normals = normals[drawn] / norms[drawn, None]
+        offsets = -np.einsum("ij,ij->i", normals, a[drawn])
+        distance = np.abs(sample @ normals.T + offsets)
+        inside = distance < self.plane_distance_m
+        counts = inside.sum(axis=0)
+        rms = np.sqrt((np.where(inside, distance, 0.0) ** 2).sum(axis=0) / np.maximum(counts, 1))
+        best = np.lexsort((rms, -counts))[0]
+        distance = np.abs(points @ normals[best] + offsets[best])
+        return np.flatnonzero(distance < self.plane_distance_m)
 
 
 def minor_extent_m(points: np.ndarray) -> float:

@@ -278,6 +278,11 @@ class GeometricConfig(Section):
     )
     max_planes: int = Field(6, ge=0, description="Planes tried per frame.")
     ransac_iterations: int = Field(60, ge=1, description="RANSAC iterations per plane.")
+    ransac_points: int = Field(
+        4000,
+        ge=3,
+        description="Most points RANSAC scores a plane on (evenly spread; inliers from all).",
+    )
     jump_ratios: list[float] = Field(
         default_factory=lambda: [0.01, 0.03],
         description="Depth jumps (share of depth) that cut segments; one scale each.",

@@ -98,6 +98,7 @@ def proposal_source(cfg: PerceptionConfig) -> ProposalSource:
         plane_min_extent_m=g.plane_min_extent_m,
         max_planes=g.max_planes,
         ransac_iterations=g.ransac_iterations,
+        ransac_points=g.ransac_points,
         jump_ratios=tuple(g.jump_ratios),
         crease_deg=g.crease_deg,
         merge_px=g.merge_px,

@@ -77,6 +77,21 @@ def test_structure_is_the_floor_and_wall():
     assert structure[valid & ~on_object].mean() > 0.99
 
 
+def test_a_plane_scored_on_a_sample_takes_its_inliers_from_every_point():
+    # A tilted plane's points (2 mm noise) among points 5-50 cm off it: RANSAC on 500 of the
+    # 20,000 finds the plane, and every plane point, and only those, are its inliers.
+    rng = np.random.default_rng(1)
+    normal = np.array([0.1, -0.95, 0.3]) / np.linalg.norm([0.1, -0.95, 0.3])
+    basis = np.linalg.svd(normal[None])[2][1:]
+    on = rng.uniform(-2, 2, (12000, 2)) @ basis + rng.normal(0, 0.002, (12000, 1)) * normal
+    off = rng.uniform(-2, 2, (8000, 2)) @ basis
+    off += rng.choice([-1, 1], (8000, 1)) * rng.uniform(0.05, 0.5, (8000, 1)) * normal
+    points = np.concatenate([on, off]) + [0.3, 1.2, 2.5]
+    source = GeometricProposals(ransac_points=500)
+    inliers = source.plane_inliers(points, np.random.default_rng(0))
+    assert np.array_equal(inliers, np.arange(12000))
+
+
 def test_segments_too_small_for_the_size_filter_are_skipped():
     mask = np.zeros((60, 80), bool)
     mask[5:9, 5:9] = True  # 16 px wide at scale 4: under 640x480's 33 px
