@@ -136,12 +136,13 @@ class GeometricProposals:
             return np.zeros(0, np.int64)
         normals = normals[drawn] / norms[drawn, None]
         offsets = -np.einsum("ij,ij->i", normals, a[drawn])
-        distance = np.abs(sample @ normals.T + offsets)
+        # einsum's own loops, not BLAS: BLAS's threads would crowd the proposal workers' cores.
+        distance = np.abs(np.einsum("ij,kj->ik", sample, normals) + offsets)
         inside = distance < self.plane_distance_m
         counts = inside.sum(axis=0)
         rms = np.sqrt((np.where(inside, distance, 0.0) ** 2).sum(axis=0) / np.maximum(counts, 1))
         best = np.lexsort((rms, -counts))[0]
-        distance = np.abs(points @ normals[best] + offsets[best])
+        distance = np.abs(np.einsum("ij,j->i", points, normals[best]) + offsets[best])
         return np.flatnonzero(distance < self.plane_distance_m)
 
 
