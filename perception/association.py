@@ -238,8 +238,7 @@ def depth_under(
     seen = ahead & (iu >= 0) & (iu < w) & (iv >= 0) & (iv < h)
     # Read at a clipped pixel and zeroed where not seen: cheaper than selecting the seen ones.
     flat = np.clip(iv, 0, h - 1) * w + np.clip(iu, 0, w - 1)
-    measured = np.where(seen, view.depth_m.ravel()[flat], 0)
-    return seen, measured.astype(view.depth_m.dtype, copy=False)
+    return seen, np.where(seen, view.depth_m.ravel()[flat], 0)  # a Python 0 keeps the dtype
 
 
 def matched(iou: np.ndarray, min_iou: float, mutual: bool) -> tuple[np.ndarray, np.ndarray]:

@@ -17,7 +17,8 @@ from perception.proposals import Proposals, ProposalSource
 from perception.threads import available_cores
 
 # Below this many frames a pool's start (each worker imports ssod, OpenCV and Open3D: 2-3 s on
-# two cores) eats most of what it saves at 60 ms a frame.
+# two cores) eats most of what it saves. At ~30 ms a geometric frame even 300 frames may not
+# gain: one process 21.8 frames/s against two workers' 19.0 on bench house 9001 (2026-12-17).
 POOL_LEAST_FRAMES = 100
 # Frames a worker takes at a time: few enough that the last ones spread over every worker.
 CHUNK_FRAMES = 2
