@@ -2,8 +2,11 @@
 
 A geometric frame's proposals depend on that frame alone (its RANSAC draws from a generator
 seeded for the frame), so worker processes give the table one process
-gives, byte for byte, in frame order. Workers are spawned, not forked: the parent may hold
-OpenMP and torch thread pools a forked child could deadlock on.
+gives, byte for byte, in frame order. Workers are forked from multiprocessing's fork server,
+not from the parent (which may hold OpenMP and torch thread pools a forked child could deadlock
+on) and not spawned: a spawned worker imports the caller's main module and ssod anew (2-3 s a
+worker with ``ssod`` as the main module, ~10 s beside a script that imports torch), where the
+server imports them once and forks each worker ready in milliseconds.
 """
 
 from __future__ import annotations
@@ -16,10 +19,12 @@ from mapping.sequence import Sequence
 from perception.proposals import Proposals, ProposalSource
 from perception.threads import available_cores
 
-# Below this many frames a pool's start (each worker imports ssod, OpenCV and Open3D: 2-3 s on
-# two cores) eats most of what it saves. At ~30 ms a geometric frame even 300 frames may not
-# gain: one process 21.8 frames/s against two workers' 19.0 on bench house 9001 (2026-12-17).
+# Below this many frames a pool's start (the fork server's imports, once a process, and the
+# sequence pickled to each worker) eats most of what it saves.
 POOL_LEAST_FRAMES = 100
+# What the fork server imports before it forks a worker: the caller's main module (which a
+# worker would otherwise run again) and what a worker proposes with.
+SERVER_PRELOAD = ["__main__", "mapping.sequence", "perception.frame_pool", "perception.geometric"]
 # Frames a worker takes at a time: few enough that the last ones spread over every worker.
 CHUNK_FRAMES = 2
 
@@ -57,7 +62,8 @@ def proposed_frames(seq: Sequence, source: ProposalSource, workers: int) -> Iter
         for i in range(len(seq)):
             yield source.propose(seq.frame(i))
         return
-    context = multiprocessing.get_context("spawn")
+    context = multiprocessing.get_context("forkserver")
+    context.set_forkserver_preload(SERVER_PRELOAD)  # no effect once the server runs
     pool = ProcessPoolExecutor(workers, context, initializer=_adopt, initargs=(seq, source))
     try:
         yield from pool.map(_worker_proposals, range(len(seq)), chunksize=CHUNK_FRAMES)

@@ -1,7 +1,10 @@
 import dataclasses
 import multiprocessing
+import os
+from concurrent.futures.process import BrokenProcessPool
 
 import numpy as np
+import pytest
 
 from mapping.readers import open_sequence
 from perception import frame_pool
@@ -39,3 +42,24 @@ def test_a_daemonic_process_proposes_alone(perception_world, monkeypatch):
     monkeypatch.setattr(frame_pool, "POOL_LEAST_FRAMES", 2)
     monkeypatch.setattr(multiprocessing.current_process(), "daemon", True, raising=False)
     assert len(list(proposed_frames(seq, GeometricProposals(width=160), workers=2))) == 3
+
+
+class _DiesOnThirdFrame(GeometricProposals):
+    def propose(self, frame):
+        if frame.name == self.fatal:
+            os._exit(3)  # a worker killed mid-frame (out of memory, a signal)
+        return super().propose(frame)
+
+
+def test_a_worker_that_dies_raises_in_the_parent(perception_world, monkeypatch):
+    seq = open_sequence(perception_world / "grid_1")
+    seq = dataclasses.replace(seq, records=seq.records[:6])
+    monkeypatch.setattr(frame_pool, "POOL_LEAST_FRAMES", 2)
+    source = _DiesOnThirdFrame(width=160)
+    source.fatal = seq.records[2].name
+    with pytest.raises(BrokenProcessPool):
+        list(proposed_frames(seq, source, workers=2))
+    # The fork server outlives a broken pool: the next one proposes as one process does.
+    healthy = GeometricProposals(width=160)
+    pooled = list(proposed_frames(seq, healthy, workers=2))
+    assert [len(p) for p in pooled] == [len(healthy.propose(seq.frame(i))) for i in range(6)]
