@@ -23,8 +23,9 @@ from perception.threads import available_cores
 # sequence pickled to each worker) eats most of what it saves.
 POOL_LEAST_FRAMES = 100
 # What the fork server imports before it forks a worker: the caller's main module (which a
-# worker would otherwise run again) and what a worker proposes with.
-SERVER_PRELOAD = ["__main__", "mapping.sequence", "perception.frame_pool", "perception.geometric"]
+# worker would otherwise run again), this module (the workers' functions; it imports the
+# sequence readers) and the geometric source.
+SERVER_PRELOAD = ["__main__", "perception.frame_pool", "perception.geometric"]
 # Frames a worker takes at a time: few enough that the last ones spread over every worker.
 CHUNK_FRAMES = 2
 

@@ -1,10 +1,11 @@
 """Geometric proposals from depth alone: remove the dominant planes, segment what remains.
 
-Floors, walls and table tops are found by RANSAC (Open3D) and taken away when they are large
-in metric extent (an object's face is a plane too, but a small one); what remains is cut at
-depth jumps and split into connected components, whose boxes are the proposals. Several jump
-thresholds and a merge of touching segments give proposals at more than one scale, overlapping
-the way an RPN's do. No weights, class-agnostic, and fast: it works on a downscaled depth image.
+Floors, walls and table tops are found by RANSAC (``plane_inliers``, in numpy) and taken away
+when they are large in metric extent (an object's face is a plane too, but a small one); what
+remains is cut at depth jumps and split into connected components, whose boxes are the
+proposals. Several jump thresholds and a merge of touching segments give proposals at more
+than one scale, overlapping the way an RPN's do. No weights, class-agnostic, and fast: it
+works on a downscaled depth image.
 """
 
 from __future__ import annotations
