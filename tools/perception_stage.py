@@ -89,23 +89,10 @@ def proposal_source(cfg: PerceptionConfig) -> ProposalSource:
             device=p.device,
             min_size=p.rpn_min_size,
         )
-    g = p.geometric
-    return GeometricProposals(
-        width=g.width,
-        depth_max_m=g.depth_max_m,
-        plane_distance_m=g.plane_distance_m,
-        plane_min_share=g.plane_min_share,
-        plane_min_extent_m=g.plane_min_extent_m,
-        max_planes=g.max_planes,
-        ransac_iterations=g.ransac_iterations,
-        ransac_points=g.ransac_points,
-        jump_ratios=tuple(g.jump_ratios),
-        crease_deg=g.crease_deg,
-        merge_px=g.merge_px,
-        min_segment_px=g.min_segment_px,
-        nms_iou=p.nms_iou,
-        max_count=p.max_per_frame,
-    )
+    # Every field of the geometric section is a keyword of the source, by the same name.
+    g = p.geometric.model_dump()
+    g["jump_ratios"] = tuple(g["jump_ratios"])
+    return GeometricProposals(**g, nms_iou=p.nms_iou, max_count=p.max_per_frame)
 
 
 def association_rule(cfg: PerceptionConfig, rule: str | None = None) -> AssociationRule:
