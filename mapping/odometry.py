@@ -25,13 +25,11 @@ import open3d as o3d
 from mapping.camera import downscaled_depth, downscaled_rgbd
 from mapping.frame import Frame
 from mapping.geometry import backproject, inverse, motion_size, orthonormalized, rigidity_problem
+from mapping.pyramid import PyramidLevel, rgbd_pyramid
 
 _O = o3d.t.pipelines.odometry
-_METHODS = {
-    "hybrid": _O.Method.Hybrid,
-    "intensity": _O.Method.Intensity,
-    "depth": _O.Method.PointToPlane,
-}
+_METHODS = ("hybrid", "intensity", "depth")
+_NAN = float("nan")
 
 
 @dataclass(frozen=True, eq=False)
@@ -52,7 +50,13 @@ class OdometryStep:
 
 
 class RgbdOdometry:
-    """Open3D tensor RGB-D odometry (multi-scale), on frames downscaled to ``width`` pixels."""
+    """Open3D's tensor RGB-D odometry (multi-scale), on frames downscaled to ``width`` pixels.
+
+    The coarse-to-fine Gauss-Newton loop of ``rgbd_odometry_multi_scale`` (its per-iteration
+    solvers, its early exit, its criteria) runs here on a pyramid from ``mapping.pyramid``:
+    Open3D's own pyramid does not repeat from run to run (see there). Each frame's pyramid is
+    built once, in ``prepare``, not once per registration.
+    """
 
     def __init__(
         self,
@@ -69,23 +73,24 @@ class RgbdOdometry:
                 f"unknown RGB-D odometry method {method!r}; use one of {list(_METHODS)}"
             )
         self.width = width
-        self.method = _METHODS[method]
+        self.method = method
         self.criteria = [_O.OdometryConvergenceCriteria(int(n)) for n in iterations]
         self.depth_max_m = depth_max_m
         self.depth_diff_m = depth_diff_m
+        self.loss = _O.OdometryLossParams(depth_outlier_trunc=depth_diff_m)
         self.device = o3d.core.Device(device)
 
     def prepare(self, frame: Frame) -> PreparedFrame:
-        """The frame as the odometry wants it (downscaled, float images on the device)."""
+        """The frame as the odometry wants it: downscaled, its pyramid built."""
         rgb, depth, intrinsics = frame.rgb, frame.depth_m, frame.intrinsics
         if self.width:
             rgb, depth, intrinsics = downscaled_rgbd(rgb, depth, intrinsics, self.width)
-        K = intrinsics.K
-        image = o3d.t.geometry.RGBDImage(
-            o3d.t.geometry.Image(np.ascontiguousarray(rgb, dtype=np.float32) / 255.0),
-            o3d.t.geometry.Image(np.ascontiguousarray(depth, dtype=np.float32)),
-        ).to(self.device)
-        return PreparedFrame(image, K, float((depth > 0).mean()))
+        levels = rgbd_pyramid(
+            rgb, depth, intrinsics.K, levels=len(self.criteria),
+            depth_max_m=self.depth_max_m, depth_diff_m=self.depth_diff_m,
+        )  # fmt: skip
+        depth = np.ascontiguousarray(depth, dtype=np.float32)
+        return PreparedFrame(levels, depth, intrinsics.K, float((depth > 0).mean()))
 
     def register(
         self,
@@ -98,34 +103,73 @@ class RgbdOdometry:
 
         ``method`` overrides the configured one (``hybrid``, ``intensity`` or ``depth``).
         """
+        T = o3d.core.Tensor(np.asarray(init_T_target_source, dtype=np.float64))
+        fitness, rmse = 1.0, 0.0  # Open3D's start: no early exit at the first iteration
         try:
-            result = _O.rgbd_odometry_multi_scale(
-                source.image,
-                target.image,
-                o3d.core.Tensor(target.K, device=self.device),
-                o3d.core.Tensor(init_T_target_source, device=self.device),
-                1.0,
-                self.depth_max_m,
-                self.criteria,
-                _METHODS[method] if method else self.method,
-                _O.OdometryLossParams(depth_outlier_trunc=self.depth_diff_m),
-            )
-        except RuntimeError:  # Open3D raises on a singular system: nothing to align
+            for src, tgt, criteria in zip(source.levels, target.levels, self.criteria):
+                iterate = self._iteration(method or self.method, src, tgt)
+                for _ in range(criteria.max_iteration):
+                    delta = iterate(T)
+                    T = delta.transformation.matmul(T)
+                    if _converged(fitness, rmse, delta, criteria):
+                        break
+                    fitness, rmse = float(delta.fitness), float(delta.inlier_rmse)
+        except RuntimeError:  # Open3D raises on a singular system or no inliers
             return None
-        T = result.transformation.cpu().numpy().astype(np.float64)
+        T = T.numpy()
         if rigidity_problem(T, tolerance=1e-3) is not None:
             return None
-        return OdometryStep(
-            orthonormalized(T), float(result.fitness), float(result.inlier_rmse), "rgbd"
+        return OdometryStep(orthonormalized(T), fitness, rmse, "rgbd")
+
+    def _iteration(self, method: str, src: PyramidLevel, tgt: PyramidLevel):
+        """One Gauss-Newton step of ``method`` at one level: guess (4x4 tensor) -> result.
+
+        The guess and ``K`` stay on the host, where Open3D's kernels take them on any device.
+        """
+        K = o3d.core.Tensor(tgt.K.astype(np.float64))
+        trunc, loss = self.loss.depth_outlier_trunc, self.loss
+        source_depth, target_depth = self._image(src.depth_m), self._image(tgt.depth_m)
+        vertices = _vertex_map(source_depth, K)
+        if method == "depth":
+            args = (vertices, _vertex_map(target_depth, K), self._normals(target_depth, K), K)
+            return lambda T: _O.compute_odometry_result_point_to_plane(
+                *args, T, trunc, loss.depth_huber_delta
+            )
+        depth_dx, depth_dy, intensity_dx, intensity_dy = map(self._image, tgt.gradients())
+        images = (
+            source_depth,
+            target_depth,
+            self._image(src.intensity),
+            self._image(tgt.intensity),
         )
+        if method == "intensity":
+            args = (*images, intensity_dx, intensity_dy, vertices, K)
+            return lambda T: _O.compute_odometry_result_intensity(
+                *args, T, trunc, loss.intensity_huber_delta
+            )
+        args = (*images, depth_dx, depth_dy, intensity_dx, intensity_dy, vertices, K)
+        return lambda T: _O.compute_odometry_result_hybrid(
+            *args, T, trunc, loss.depth_huber_delta, loss.intensity_huber_delta
+        )
+
+    def _image(self, image: np.ndarray) -> o3d.core.Tensor:
+        """An HxW float32 image as the HxWx1 tensor on the device that Open3D's kernels take."""
+        tensor = o3d.core.Tensor(np.ascontiguousarray(image[..., None]))
+        return tensor if tensor.device == self.device else tensor.to(self.device)
+
+    @staticmethod
+    def _normals(depth: o3d.core.Tensor, K: o3d.core.Tensor) -> o3d.core.Tensor:  # noqa: N803
+        """Normals as Open3D's point-to-plane odometry makes them (of the smoothed depth)."""
+        smooth = o3d.t.geometry.Image(depth).filter_bilateral(5, 5.0, 10.0)
+        return smooth.create_vertex_map(K, _NAN).create_normal_map(_NAN).as_tensor()
 
     def information(
         self, source: PreparedFrame, target: PreparedFrame, T_target_source: np.ndarray
     ) -> np.ndarray:
         """Open3D's 6x6 information matrix of a registration (its convention, see posegraph)."""
         info = _O.compute_odometry_information_matrix(
-            source.image.depth,
-            target.image.depth,
+            o3d.t.geometry.Image(self._image(source.depth_m)),
+            o3d.t.geometry.Image(self._image(target.depth_m)),
             o3d.core.Tensor(target.K, device=self.device),
             o3d.core.Tensor(T_target_source, device=self.device),
             self.depth_diff_m,
@@ -135,10 +179,24 @@ class RgbdOdometry:
         return info.cpu().numpy().astype(np.float64)
 
 
+def _vertex_map(depth: o3d.core.Tensor, K: o3d.core.Tensor) -> o3d.core.Tensor:  # noqa: N803
+    """HxWx3 camera-frame points of an HxWx1 depth tensor; NaN where the depth is."""
+    return o3d.t.geometry.Image(depth).create_vertex_map(K, _NAN).as_tensor()
+
+
+def _converged(fitness: float, rmse: float, delta, criteria) -> bool:
+    """Open3D's early exit: fitness and RMSE both changed by less than their relative bounds."""
+    if fitness <= 0 or rmse <= 0:
+        return False
+    return (
+        abs(fitness - delta.fitness) / fitness < criteria.relative_fitness
+        and abs(rmse - delta.inlier_rmse) / rmse < criteria.relative_rmse
+    )
+
+
 def prepared_cloud(frame: PreparedFrame, voxel_m: float) -> o3d.geometry.PointCloud:
     """The prepared frame's depth as a legacy cloud (camera frame), downsampled, with normals."""
-    depth = frame.image.depth.as_tensor().cpu().numpy().reshape(frame.image.depth.rows, -1)
-    points = backproject(depth, frame.K).reshape(-1, 3)
+    points = backproject(frame.depth_m, frame.K).reshape(-1, 3)
     cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points[points[:, 2] > 0]))
     cloud = cloud.voxel_down_sample(voxel_m)
     cloud.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=3 * voxel_m, max_nn=30))
@@ -179,9 +237,11 @@ def coarse_icp(
 
 @dataclass(frozen=True, eq=False)
 class PreparedFrame:
-    """A frame ready for RGB-D odometry: the Open3D image, its 3x3 K, the valid-depth share."""
+    """A frame ready for RGB-D odometry: its pyramid (coarsest level first), its depth as read
+    (HxW float32 metres, 0 where invalid) with that size's 3x3 ``K``, the valid-depth share."""
 
-    image: o3d.t.geometry.RGBDImage
+    levels: tuple[PyramidLevel, ...]
+    depth_m: np.ndarray
     K: np.ndarray
     valid_depth: float
 

@@ -34,8 +34,9 @@ def tour(exact_world):
     return open_sequence(exact_world / "trajectory_1")
 
 
-def test_rgbd_odometry_recovers_a_perturbed_relative_pose(tour):
-    odo = RgbdOdometry(width=160)
+@pytest.mark.parametrize("method", ["hybrid", "intensity", "depth"])
+def test_rgbd_odometry_recovers_a_perturbed_relative_pose(tour, method):
+    odo = RgbdOdometry(width=160, method=method)
     a, b = tour.frame(10), tour.frame(12)
     true = inverse(a.T_world_cam) @ b.T_world_cam
     start = true @ make_T(Rotation.from_rotvec([0, 0.03, 0]).as_matrix(), [0.02, 0, 0.01])
@@ -45,6 +46,50 @@ def test_rgbd_odometry_recovers_a_perturbed_relative_pose(tour):
     assert step.fitness > 0.5
     info = odo.information(odo.prepare(b), odo.prepare(a), step.T_target_source)
     assert info.shape == (6, 6) and np.allclose(info, info.T) and np.linalg.matrix_rank(info) == 6
+
+
+def test_rgbd_odometry_runs_open3ds_multi_scale_loop(tour):
+    """The same answer as rgbd_odometry_multi_scale on the same images, to its border pixels."""
+    import open3d as o3d
+
+    from mapping.camera import downscaled_rgbd
+
+    odo = RgbdOdometry(width=160)
+    a, b = tour.frame(10), tour.frame(12)
+    start = inverse(a.T_world_cam) @ b.T_world_cam @ make_T(np.eye(3), [0.01, 0, 0])
+    ours = odo.register(odo.prepare(b), odo.prepare(a), start)
+    images = []
+    for f in (b, a):
+        rgb, depth, small = downscaled_rgbd(f.rgb, f.depth_m, f.intrinsics, 160)
+        images.append(o3d.t.geometry.RGBDImage(
+            o3d.t.geometry.Image(np.ascontiguousarray(rgb, dtype=np.float32) / 255),
+            o3d.t.geometry.Image(np.ascontiguousarray(depth, dtype=np.float32)),
+        ))  # fmt: skip
+    O = o3d.t.pipelines.odometry  # noqa: N806
+    theirs = O.rgbd_odometry_multi_scale(
+        *images, o3d.core.Tensor(small.K), o3d.core.Tensor(start), 1.0, odo.depth_max_m,
+        odo.criteria, O.Method.Hybrid, O.OdometryLossParams(depth_outlier_trunc=odo.depth_diff_m),
+    )  # fmt: skip
+    trans, rot = _error(ours.T_target_source, theirs.transformation.numpy())
+    assert trans < 1e-3 and rot < 0.05
+    assert abs(ours.fitness - theirs.fitness) < 0.01
+
+
+def test_rgbd_registration_repeats_bit_for_bit(tour):
+    # Open3D's own pyramid (Image.PyrDown) rounds some border pixels one way or the other
+    # depending on where its buffers lie: the same frames, prepared again, gave other poses.
+    # (On one thread, as the mapping stage runs it: Open3D's reductions sum in thread order.)
+    from mapping.threads import open3d_threads
+
+    odo = RgbdOdometry(width=160)
+    frames = [tour.frame(i) for i in range(8)]
+    runs = []
+    with open3d_threads(1):
+        for _ in range(2):
+            prepared = [odo.prepare(f) for f in frames]
+            runs.append([odo.register(b, a, np.eye(4)).T_target_source
+                         for a, b in zip(prepared, prepared[1:])])  # fmt: skip
+    assert all(np.array_equal(p, q) for p, q in zip(*runs))
 
 
 def test_kiss_config_is_tuned_for_depth_cameras_or_left_at_its_defaults():
