@@ -8,7 +8,8 @@ The policy (``OdometryPolicy``) does what the measurements on the synthetic hous
 Open3D's hybrid (photometric + geometric) odometry from a constant-velocity guess is the most
 accurate, but a wrong guess (the robot stops turning, or reverses) sends it to a wrong minimum
 with a still decent fitness; a photometric retry, the previous frame and a try from the identity
-are cheap and fix that, and a motion no robot base could make in one frame is refused. Where
+are cheap and fix that, and a motion no robot base could make in one frame (far from both the
+prediction and rest) is refused. Where
 photometric alignment has nothing to hold (bare walls, a blurred frame), KISS-ICP registers the
 two depth clouds; where both fail (no depth), the step keeps the last velocity and is flagged
 as lost.
@@ -453,6 +454,14 @@ class OdometryPolicy:
         return best
 
     def _plausible(self, T: np.ndarray, predicted: np.ndarray) -> bool:
-        """Whether ``T`` is within one frame's change of motion from the prediction."""
-        metres, degrees = motion_size(inverse(predicted) @ T)
-        return metres <= self.max_jump_m and degrees <= self.max_jump_deg
+        """Whether ``T`` is within one frame's change of motion from the prediction or from rest.
+
+        From rest too: where the camera turned the other way (a reversed turn), the prediction
+        is off by both turns, and measured against it alone every right answer was refused and
+        the wrong velocity kept, frame after frame (17 frames lost on a tuning tour).
+        """
+        for reference in (predicted, np.eye(4)):
+            metres, degrees = motion_size(inverse(reference) @ T)
+            if metres <= self.max_jump_m and degrees <= self.max_jump_deg:
+                return True
+        return False

@@ -143,3 +143,22 @@ def test_policy_refuses_jumps():
     assert not policy._plausible(
         make_T(Rotation.from_rotvec([0, 0.5, 0]).as_matrix(), [0, 0, 0]), still
     )
+
+
+def test_policy_follows_a_turn_that_reverses(tour):
+    # The tour turns in place ever faster (to ~5 degrees a frame); played forward then back,
+    # the constant-velocity guess at the reversal is off by both turns (~10 degrees).
+    order = [*range(14, 30), *range(28, 13, -1)]
+    policy = OdometryPolicy(RgbdOdometry(width=160), KissOdometry())
+    pose, lost = tour.pose(order[0]), 0
+    for n, i in enumerate(order):
+        step = policy.step(tour.frame(i))
+        if step is None:
+            continue
+        lost += step.lost
+        pose = pose @ step.T_target_source
+        if n % 5 == 0:
+            policy.make_reference()
+    assert lost == 0
+    trans, rot = _error(pose, tour.pose(order[-1]))
+    assert trans < 0.03 and rot < 2.0
