@@ -26,7 +26,7 @@ import open3d as o3d
 from mapping.camera import downscaled_depth, downscaled_rgbd
 from mapping.frame import Frame
 from mapping.geometry import backproject, inverse, motion_size, orthonormalized, rigidity_problem
-from mapping.pyramid import PyramidLevel, rgbd_pyramid
+from mapping.pyramid import PyramidLevel, rgbd_pyramid, sobel
 
 _O = o3d.t.pipelines.odometry
 _METHODS = ("hybrid", "intensity", "depth")
@@ -56,7 +56,9 @@ class RgbdOdometry:
     The coarse-to-fine Gauss-Newton loop of ``rgbd_odometry_multi_scale`` (its per-iteration
     solvers, its early exit, its criteria) runs here on a pyramid from ``mapping.pyramid``:
     Open3D's own pyramid does not repeat from run to run (see there). Each frame's pyramid is
-    built once, in ``prepare``, not once per registration.
+    built once, in ``prepare``; a registration makes its levels' gradients and vertex maps
+    (and moves the levels to the device) itself, so that a kept keyframe holds no more memory
+    than its images.
     """
 
     def __init__(
@@ -104,11 +106,16 @@ class RgbdOdometry:
 
         ``method`` overrides the configured one (``hybrid``, ``intensity`` or ``depth``).
         """
+        method = method or self.method
+        if method not in _METHODS:
+            raise ValueError(
+                f"unknown RGB-D odometry method {method!r}; use one of {list(_METHODS)}"
+            )
         T = o3d.core.Tensor(np.asarray(init_T_target_source, dtype=np.float64))
         fitness, rmse = 1.0, 0.0  # Open3D's start: no early exit at the first iteration
         try:
             for src, tgt, criteria in zip(source.levels, target.levels, self.criteria):
-                iterate = self._iteration(method or self.method, src, tgt)
+                iterate = self._iteration(method, src, tgt)
                 for _ in range(criteria.max_iteration):
                     delta = iterate(T)
                     T = delta.transformation.matmul(T)
@@ -122,13 +129,15 @@ class RgbdOdometry:
             return None
         return OdometryStep(orthonormalized(T), fitness, rmse, "rgbd")
 
-    def _iteration(self, method: str, src: PyramidLevel, tgt: PyramidLevel):
+    def _iteration(
+        self, method: str, src: PyramidLevel, tgt: PyramidLevel
+    ) -> Callable[[o3d.core.Tensor], _O.OdometryResult]:
         """One Gauss-Newton step of ``method`` at one level: guess (4x4 tensor) -> result.
 
         The guess and ``K`` stay on the host, where Open3D's kernels take them on any device.
         """
         K = o3d.core.Tensor(tgt.K.astype(np.float64))
-        trunc, loss = self.loss.depth_outlier_trunc, self.loss
+        trunc, loss = self.depth_diff_m, self.loss
         source_depth, target_depth = self._image(src.depth_m), self._image(tgt.depth_m)
         vertices = _vertex_map(source_depth, K)
         if method == "depth":
@@ -136,7 +145,7 @@ class RgbdOdometry:
             return lambda T: _O.compute_odometry_result_point_to_plane(
                 *args, T, trunc, loss.depth_huber_delta
             )
-        depth_dx, depth_dy, intensity_dx, intensity_dy = map(self._image, tgt.gradients())
+        intensity_dx, intensity_dy = map(self._image, sobel(tgt.intensity))
         images = (
             source_depth,
             target_depth,
@@ -148,6 +157,7 @@ class RgbdOdometry:
             return lambda T: _O.compute_odometry_result_intensity(
                 *args, T, trunc, loss.intensity_huber_delta
             )
+        depth_dx, depth_dy = map(self._image, sobel(tgt.depth_m))
         args = (*images, depth_dx, depth_dy, intensity_dx, intensity_dy, vertices, K)
         return lambda T: _O.compute_odometry_result_hybrid(
             *args, T, trunc, loss.depth_huber_delta, loss.intensity_huber_delta
@@ -398,8 +408,9 @@ class OdometryPolicy:
         if self._reference is not None and self._reference is not self._prev:
             ref_frame, ref = self._reference
             via = self.register(
-                frame, prepared, ref_frame, ref, self._T_ref_prev @ motion, fallbacks=False
-            )
+                frame, prepared, ref_frame, ref, self._T_ref_prev @ motion, fallbacks=False,
+                rest=self._T_ref_prev,
+            )  # fmt: skip
             if not via.lost and via.fitness >= self.reference_fitness:
                 T_prev_cur = orthonormalized(inverse(self._T_ref_prev) @ via.T_target_source)
                 result = OdometryStep(
@@ -414,13 +425,23 @@ class OdometryPolicy:
         return result
 
     def register(
-        self, frame, prepared, target_frame, target, start: np.ndarray, fallbacks: bool = True
+        self,
+        frame,
+        prepared,
+        target_frame,
+        target,
+        start: np.ndarray,
+        fallbacks: bool = True,
+        rest: np.ndarray | None = None,
     ) -> OdometryStep:
         """Register ``frame`` into ``target_frame`` from ``start`` (see the class docstring).
 
         Without ``fallbacks`` only the tries from ``start`` are made: from the identity, a
         keyframe several degrees away converges to a wrong minimum with a decent fitness.
+        ``rest`` is where the frame would be had the camera not moved since the previous frame
+        (``T_target_prev``; the identity when the target is the previous frame).
         """
+        rest = np.eye(4) if rest is None else rest
         tries = []
         if min(prepared.valid_depth, target.valid_depth) >= self.min_valid_depth:
             identity = np.eye(4)
@@ -432,35 +453,36 @@ class OdometryPolicy:
                 ]
             for name, init, method in plan:
                 step = self.rgbd.register(prepared, target, init, method)
-                if step is not None and self._plausible(step.T_target_source, start):
+                if step is not None and self._plausible(step.T_target_source, start, rest):
                     tries.append(
                         OdometryStep(step.T_target_source, step.fitness, step.inlier_rmse_m, name)
                     )
                     if name == "rgbd" and step.fitness >= self.good_fitness:
                         break
         best = max(tries, key=lambda s: s.fitness, default=None)
-        # A base cannot jump: a result far from the predicted motion is a wrong minimum.
+        # A base cannot jump: a result far from both the prediction and rest is a wrong minimum.
         if (
             (best is None or best.fitness < self.min_fitness)
             and fallbacks
             and self.kiss is not None
         ):
             kiss = self.kiss.pair(frame, target_frame)
-            plausible = kiss is not None and self._plausible(kiss.T_target_source, start)
+            plausible = kiss is not None and self._plausible(kiss.T_target_source, start, rest)
             if plausible and kiss.fitness >= self.min_fitness:
                 best = kiss
         if best is None or best.fitness < self.min_fitness:
             return OdometryStep(start, 0.0, float("nan"), "velocity", lost=True)
         return best
 
-    def _plausible(self, T: np.ndarray, predicted: np.ndarray) -> bool:
-        """Whether ``T`` is within one frame's change of motion from the prediction or from rest.
+    def _plausible(self, T: np.ndarray, predicted: np.ndarray, rest: np.ndarray) -> bool:
+        """Whether ``T`` is within one frame's change of motion from the prediction or from
+        ``rest`` (the pose had the camera stood still since the previous frame).
 
         From rest too: where the camera turned the other way (a reversed turn), the prediction
         is off by both turns, and measured against it alone every right answer was refused and
         the wrong velocity kept, frame after frame (17 frames lost on a tuning tour).
         """
-        for reference in (predicted, np.eye(4)):
+        for reference in (predicted, rest):
             metres, degrees = motion_size(inverse(reference) @ T)
             if metres <= self.max_jump_m and degrees <= self.max_jump_deg:
                 return True

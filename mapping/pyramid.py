@@ -9,7 +9,8 @@ last bit into millimetres: the same frames gave other poses from run to run (``s
 pyramid Open3D builds, by its conventions (intensity: 5x5 Gaussian of sigma 1 with replicated
 borders, then every other pixel; depth: the ICPCUDA rule Open3D follows; gradients: 3x3 Sobel
 with replicated borders), with OpenCV and NumPy, whose results repeat (the same 12 runs: one
-trajectory).
+trajectory). At an odd size a level here keeps the even pixels, which halving K assumes;
+Open3D's resize picks others there.
 """
 
 from __future__ import annotations
@@ -32,10 +33,6 @@ class PyramidLevel:
     depth_m: np.ndarray
     intensity: np.ndarray
     K: np.ndarray
-
-    def gradients(self) -> tuple[np.ndarray, ...]:
-        """Sobel ``(depth_dx, depth_dy, intensity_dx, intensity_dy)``, each HxW float32."""
-        return (*sobel(self.depth_m), *sobel(self.intensity))
 
 
 def rgbd_pyramid(
@@ -91,7 +88,7 @@ def pyrdown_depth(depth_m: np.ndarray, diff_m: float) -> np.ndarray:
         total += np.where(near, neighbour * _WEIGHTS_5X5[dy, dx], np.float32(0.0))
         weight += near * _WEIGHTS_5X5[dy, dx]
     with np.errstate(invalid="ignore", divide="ignore"):
-        return np.where(weight > 0, total / weight, np.float32(np.nan)).astype(np.float32)
+        return np.where(weight > 0, total / weight, np.float32(np.nan))
 
 
 def sobel(image: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -48,13 +48,15 @@ def test_rgbd_odometry_recovers_a_perturbed_relative_pose(tour, method):
     assert info.shape == (6, 6) and np.allclose(info, info.T) and np.linalg.matrix_rank(info) == 6
 
 
-def test_rgbd_odometry_runs_open3ds_multi_scale_loop(tour):
-    """The same answer as rgbd_odometry_multi_scale on the same images, to its border pixels."""
+@pytest.mark.parametrize("method", ["hybrid", "intensity", "depth"])
+def test_rgbd_odometry_runs_open3ds_multi_scale_loop(tour, method):
+    """rgbd_odometry_multi_scale's answer on the same images, to its pyramid's border pixels
+    (a few iterations a level: a wrong level order or a level left out is off by ~1 mm)."""
     import open3d as o3d
 
     from mapping.camera import downscaled_rgbd
 
-    odo = RgbdOdometry(width=160)
+    odo = RgbdOdometry(width=160, method=method, iterations=(3, 2, 1))
     a, b = tour.frame(10), tour.frame(12)
     start = inverse(a.T_world_cam) @ b.T_world_cam @ make_T(np.eye(3), [0.01, 0, 0])
     ours = odo.register(odo.prepare(b), odo.prepare(a), start)
@@ -66,13 +68,24 @@ def test_rgbd_odometry_runs_open3ds_multi_scale_loop(tour):
             o3d.t.geometry.Image(np.ascontiguousarray(depth, dtype=np.float32)),
         ))  # fmt: skip
     O = o3d.t.pipelines.odometry  # noqa: N806
+    kind = {"hybrid": O.Method.Hybrid, "intensity": O.Method.Intensity}.get(method)
     theirs = O.rgbd_odometry_multi_scale(
         *images, o3d.core.Tensor(small.K), o3d.core.Tensor(start), 1.0, odo.depth_max_m,
-        odo.criteria, O.Method.Hybrid, O.OdometryLossParams(depth_outlier_trunc=odo.depth_diff_m),
+        odo.criteria, kind or O.Method.PointToPlane,
+        O.OdometryLossParams(depth_outlier_trunc=odo.depth_diff_m),
     )  # fmt: skip
     trans, rot = _error(ours.T_target_source, theirs.transformation.numpy())
-    assert trans < 1e-3 and rot < 0.05
-    assert abs(ours.fitness - theirs.fitness) < 0.01
+    # The photometric residual alone is the touchiest: 1e-5 to 1.5e-4 m from the same frames,
+    # by the thread count; the geometric ones agree to 1e-7.
+    assert trans < (5e-4 if method == "intensity" else 1e-4) and rot < 0.02
+    assert abs(ours.fitness - theirs.fitness) < 1e-3
+
+
+def test_an_unknown_method_is_refused(tour):
+    odo = RgbdOdometry(width=160)
+    frame = odo.prepare(tour.frame(10))
+    with pytest.raises(ValueError, match="unknown RGB-D odometry method"):
+        odo.register(frame, frame, np.eye(4), "photometric")
 
 
 def test_rgbd_registration_repeats_bit_for_bit(tour):
@@ -135,14 +148,20 @@ def test_policy_flags_a_frame_without_depth_and_goes_on(tour):
     assert policy.step(tour.frame(2)) is not None
 
 
-def test_policy_refuses_jumps():
+def test_policy_believes_motions_near_the_prediction_or_rest_only():
     policy = OdometryPolicy(RgbdOdometry(width=160))
-    still = np.eye(4)
-    assert policy._plausible(make_T(np.eye(3), [0.05, 0, 0]), still)
-    assert not policy._plausible(make_T(np.eye(3), [0.3, 0, 0]), still)
-    assert not policy._plausible(
-        make_T(Rotation.from_rotvec([0, 0.5, 0]).as_matrix(), [0, 0, 0]), still
-    )
+    still, moving = np.eye(4), make_T(np.eye(3), [0.07, 0, 0])  # 7 cm a frame
+    shift = lambda x: make_T(np.eye(3), [x, 0, 0])  # noqa: E731
+    assert policy._plausible(shift(0.05), still, still)
+    assert not policy._plausible(shift(0.3), still, still)
+    turn = make_T(Rotation.from_rotvec([0, 0.5, 0]).as_matrix(), [0, 0, 0])
+    assert not policy._plausible(turn, still, still)
+    assert policy._plausible(shift(-0.07), moving, still)  # reversed: 14 cm off the prediction
+    assert not policy._plausible(shift(0.2), moving, still)  # 13 cm off it, 20 cm off rest
+    # A keyframe try's rest is where the previous frame was, not the keyframe itself.
+    ref_prev = shift(0.2)
+    assert policy._plausible(ref_prev, ref_prev @ moving, ref_prev)
+    assert not policy._plausible(np.eye(4), ref_prev @ moving, ref_prev)
 
 
 def test_policy_follows_a_turn_that_reverses(tour):

@@ -57,8 +57,8 @@ def test_depth_pyrdown_weights_the_binomial_kernel_over_valid_neighbours():
     depth = np.full((10, 10), 2.0, np.float32)
     depth[4, 5] = 2.1  # a neighbour of the even pixel (4, 4) at dx = 1: weight 6 * 4 / 256
     depth[4, 3] = NAN  # an invalid one: left out of the weights
-    w_near, w_centre_row = 6 * 4 / 256, 1 - 6 * 4 / 256
-    expected = (2.1 * w_near + 2.0 * (w_centre_row - w_near)) / w_centre_row
+    w_near, w_valid = 6 * 4 / 256, 1 - 6 * 4 / 256  # one neighbour's weight, all valid ones'
+    expected = (2.1 * w_near + 2.0 * (w_valid - w_near)) / w_valid
     assert np.isclose(pyrdown_depth(depth, 0.14)[2, 2], expected, atol=1e-6)
 
 
@@ -73,13 +73,13 @@ def test_rgbd_pyramid_is_coarsest_first_with_halved_intrinsics_and_clipped_depth
     rng = np.random.default_rng(2)
     rgb = rng.integers(0, 255, (64, 96, 3), dtype=np.uint8)
     depth = np.full((64, 96), 2.0, np.float32)
-    depth[0, 0], depth[0, 2], depth[0, 4] = 0.0, 6.0, 4.9
+    depth[0, 0], depth[0, 2], depth[0, 4], depth[0, 6] = 0.0, 6.0, 4.9, 5.0
     K = np.array([[80.0, 0, 47.5], [0, 80.0, 31.5], [0, 0, 1]])
     levels = rgbd_pyramid(rgb, depth, K, levels=3, depth_max_m=5.0, depth_diff_m=0.07)
     assert [lv.depth_m.shape for lv in levels] == [(16, 24), (32, 48), (64, 96)]
     np.testing.assert_allclose(levels[0].K, [[20.0, 0, 11.875], [0, 20.0, 7.875], [0, 0, 1]])
     finest = levels[-1]
-    assert np.isnan(finest.depth_m[0, 0]) and np.isnan(finest.depth_m[0, 2])  # 0 and >= max
+    assert np.isnan(finest.depth_m[[0, 0, 0], [0, 2, 6]]).all()  # 0, beyond and at the max
     assert finest.depth_m[0, 4] == np.float32(4.9)
     gray = _o3d(rgb.astype(np.float32) / 255).rgb_to_gray().as_tensor().numpy()[..., 0]
     np.testing.assert_allclose(finest.intensity, gray, atol=1e-6)
