@@ -71,12 +71,8 @@ class RgbdOdometry:
         depth_diff_m: float = 0.07,
         device: str = "CPU:0",
     ):
-        if method not in _METHODS:
-            raise ValueError(
-                f"unknown RGB-D odometry method {method!r}; use one of {list(_METHODS)}"
-            )
         self.width = width
-        self.method = method
+        self.method = _known_method(method)
         self.criteria = [_O.OdometryConvergenceCriteria(int(n)) for n in iterations]
         self.depth_max_m = depth_max_m
         self.depth_diff_m = depth_diff_m
@@ -106,11 +102,7 @@ class RgbdOdometry:
 
         ``method`` overrides the configured one (``hybrid``, ``intensity`` or ``depth``).
         """
-        method = method or self.method
-        if method not in _METHODS:
-            raise ValueError(
-                f"unknown RGB-D odometry method {method!r}; use one of {list(_METHODS)}"
-            )
+        method = _known_method(method or self.method)
         T = o3d.core.Tensor(np.asarray(init_T_target_source, dtype=np.float64))
         fitness, rmse = 1.0, 0.0  # Open3D's start: no early exit at the first iteration
         try:
@@ -188,6 +180,13 @@ class RgbdOdometry:
             self.depth_max_m,
         )
         return info.cpu().numpy().astype(np.float64)
+
+
+def _known_method(method: str) -> str:
+    """``method`` where it is one of ``_METHODS``; a ValueError naming them where not."""
+    if method not in _METHODS:
+        raise ValueError(f"unknown RGB-D odometry method {method!r}; use one of {list(_METHODS)}")
+    return method
 
 
 def _vertex_map(depth: o3d.core.Tensor, K: o3d.core.Tensor) -> o3d.core.Tensor:  # noqa: N803
