@@ -7,8 +7,11 @@ long recording never sits in memory and every dataset behaves alike downstream.
 
 from __future__ import annotations
 
-from collections.abc import Iterator, Mapping
+from collections import deque
+from collections.abc import Iterable, Iterator, Mapping
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
+from itertools import islice
 from pathlib import Path
 
 import numpy as np
@@ -63,8 +66,28 @@ class Sequence:
         return len(self.records)
 
     def __iter__(self) -> Iterator[Frame]:
-        for i in range(len(self)):
-            yield self.frame(i)
+        return self.frames()
+
+    def frames(self, indices: Iterable[int] | None = None, ahead: int = 2) -> Iterator[Frame]:
+        """The frames at ``indices`` (every frame by default) in their order, read up to
+        ``ahead`` frames before they are wanted.
+
+        Decoding a frame's PNGs is as much work as a mapping step on it, and OpenCV lets go of
+        the interpreter while it decodes: one reader thread keeps a second core on it while the
+        caller works. The frames and any error reading one arrive as ``frame`` gives them, in
+        order; frames read ahead of a consumer that stops are dropped.
+        """
+        order = iter(range(len(self)) if indices is None else indices)
+        with ThreadPoolExecutor(max_workers=1, thread_name_prefix="ssod-reader") as reader:
+            pending = deque(reader.submit(self.frame, i) for _, i in zip(range(ahead + 1), order))
+            try:
+                while pending:
+                    frame = pending.popleft().result()
+                    pending.extend(reader.submit(self.frame, i) for i in islice(order, 1))
+                    yield frame
+            finally:
+                for future in pending:
+                    future.cancel()
 
     @property
     def intrinsics(self) -> Intrinsics:

@@ -101,8 +101,13 @@ def estimate_poses(
     edges += _local_edges(policy, keyframes, kept, odometry, loops)
     accepted, rejected = [], 0
     budget = [loops.global_attempts]
+    # A keyframe meets several candidates in a row (the later one's nearest earlier ones): its
+    # ICP cloud is made once while it is in use.
+    clouds = functools.lru_cache(maxsize=64)(prepared_cloud)
     for i, j in candidates:
-        edge = _verified_loop(policy, keyframes[i], keyframes[j], kept, odometry, loops, budget)
+        edge = _verified_loop(
+            policy, keyframes[i], keyframes[j], kept, odometry, loops, budget, clouds
+        )
         if edge is None:
             rejected += 1
         else:
@@ -242,16 +247,18 @@ def _local_edges(policy, keyframes, kept, odometry, loops: LoopSettings):
 
 
 def _verified_loop(
-    policy: OdometryPolicy, a: int, b: int, kept, odometry, loops: LoopSettings, budget: list[int]
-):
-    """A loop edge b -> a (``T_b_a``) if registration confirms the two keyframes overlap."""
+    policy: OdometryPolicy, a: int, b: int, kept, odometry, loops: LoopSettings, budget: list[int],
+    clouds: Callable[[PreparedFrame, float], object] = prepared_cloud,
+):  # fmt: skip
+    """A loop edge b -> a (``T_b_a``) if registration confirms the two keyframes overlap;
+    ``clouds`` makes a keyframe's ICP cloud (``prepared_cloud`` or a cache of it)."""
     prep_a, prep_b = kept[a], kept[b]
     guess = inverse(odometry[b]) @ odometry[a]
     best = _best_registration(policy, prep_a, prep_b, guess)
     if best is None or best.fitness < loops.min_fitness:
         # Drift put the guess too far for image alignment: let the geometry pull it in first,
         # and believe it where image alignment from there agrees (two methods, one answer).
-        start, fitness = coarse_icp(prep_a, prep_b, guess)
+        start, fitness = coarse_icp(prep_a, prep_b, guess, cloud_of=clouds)
         if fitness < loops.icp_min_fitness:
             if budget[0] <= 0:
                 return None

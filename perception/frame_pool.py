@@ -60,8 +60,8 @@ def proposed_frames(seq: Sequence, source: ProposalSource, workers: int) -> Iter
     ``BrokenProcessPool`` here rather than leaving its frames unanswered."""
     alone = workers <= 1 or len(seq) < POOL_LEAST_FRAMES or not source.per_frame
     if alone or multiprocessing.current_process().daemon:
-        for i in range(len(seq)):
-            yield source.propose(seq.frame(i))
+        for frame in seq:
+            yield source.propose(frame)
         return
     context = multiprocessing.get_context("forkserver")
     context.set_forkserver_preload(SERVER_PRELOAD)  # no effect once the server runs

@@ -227,7 +227,8 @@ def cluster_montage(seq, table: ProposalTable, labels: np.ndarray, cfg) -> bytes
         rows.append(np.sort(rng.choice(members, min(cfg.montage_crops, len(members)), False)))
     wanted = np.concatenate(rows)
     groups = [wanted[table.frame[wanted] == f] for f in np.unique(table.frame[wanted])]
-    frames = ((seq.frame(int(table.frame[g[0]])), g, table.boxes_xyxy_px[g]) for g in groups)
+    reads = seq.frames(int(table.frame[g[0]]) for g in groups)
+    frames = ((frame, g, table.boxes_xyxy_px[g]) for frame, g in zip(reads, groups))
     side = 64
     bank = crop_bank(frames, len(table), size=side, jitter=0)
     canvas = np.full((count * (side + 4), cfg.montage_crops * (side + 4) + 40, 3), 255, np.uint8)

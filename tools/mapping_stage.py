@@ -142,10 +142,9 @@ def _map_frame(seq: Sequence, estimate: PoseEstimate) -> dict:
 def _fuse(seq: Sequence, poses, cfg: MappingConfig, progress: Progress | None) -> TsdfMap:
     fused = tsdf_map(cfg)
     picks = [i for i in range(0, len(seq), cfg.tsdf.every_nth_frame) if poses[i] is not None]
-    for n, i in enumerate(picks):
-        frame = seq.frame(i)
+    for n, frame in enumerate(seq.frames(picks)):
         rgb, depth, k = downscaled_rgbd(frame.rgb, frame.depth_m, frame.intrinsics, cfg.tsdf.width)
-        fused.integrate(rgb, depth, k.K, poses[i])
+        fused.integrate(rgb, depth, k.K, poses[frame.index])
         if progress:
             progress("map", n + 1, len(picks))
     return fused

@@ -236,11 +236,10 @@ def depth_views(seq: Sequence, poses, width: int, progress: Progress | None = No
 def iter_depth_views(seq: Sequence, poses, width: int, progress: Progress | None = None):
     """Each frame's ``DepthView`` at ``width`` px with its pose (None: unposed), read one at a
     time; ``progress("depth", n, frames)`` after each."""
-    for i in range(len(seq)):
-        frame = seq.frame(i)
-        yield DepthView.of(frame.depth_m, frame.intrinsics, poses[i], width)
+    for frame in seq:
+        yield DepthView.of(frame.depth_m, frame.intrinsics, poses[frame.index], width)
         if progress:
-            progress("depth", i + 1, len(seq))
+            progress("depth", frame.index + 1, len(seq))
 
 
 def posed_box_points(
@@ -251,12 +250,13 @@ def posed_box_points(
     T_world_cam, those proposals' ids, their ``BoxPoints`` at ``width`` px within
     ``foreground_m``); ``progress(task, n, frames)`` after each frame."""
     frames = np.unique(table.frame[wanted])
+    reads = seq.frames(int(f) for f in frames if poses[f] is not None)
     for n, f in enumerate(frames):
         T = poses[f]
         if T is not None:
             ids = table.ids_of(int(f))
             ids = ids[wanted[ids]]
-            frame = seq.frame(int(f))
+            frame = next(reads)
             view = DepthView.of(frame.depth_m, frame.intrinsics, T, width)
             yield frame, T, ids, BoxPoints(view, table.boxes_xyxy_px[ids], foreground_m)
         if progress:
@@ -338,11 +338,11 @@ def crops_of(seq: Sequence, table: ProposalTable, cfg: EmbeddingConfig, ids=None
     wanted = np.ones(len(table), bool) if ids is None else np.isin(np.arange(len(table)), ids)
 
     def frames():
-        for f in range(table.frames):
-            own = table.ids_of(f)
+        held = [f for f in range(table.frames) if wanted[table.ids_of(f)].any()]
+        for frame in seq.frames(held):
+            own = table.ids_of(frame.index)
             own = own[wanted[own]]
-            if len(own):
-                yield seq.frame(f), own, table.boxes_xyxy_px[own]
+            yield frame, own, table.boxes_xyxy_px[own]
 
     return crop_bank(
         frames(),
@@ -490,11 +490,9 @@ def object_like(
     """(N,) bool: the proposals (of ``frames``, default all) that look like objects by
     ``cfg``'s thresholds (perception/objectness.py and the proposal score)."""
     like = np.zeros(len(table), bool)
-    for f in range(table.frames) if frames is None else frames:
-        ids = table.ids_of(int(f))
-        if len(ids) == 0:
-            continue
-        frame = seq.frame(int(f))
+    frames = range(table.frames) if frames is None else frames
+    for frame in seq.frames(int(f) for f in frames if len(table.ids_of(int(f)))):
+        ids = table.ids_of(frame.index)
         cues = object_cues(frame.depth_m, frame.intrinsics.K[0, 0], table.boxes_xyxy_px[ids])
         like[ids] = cues.object_like(cfg.object_max_extent_m, cfg.object_min_standout)
     return like & (table.score >= cfg.object_min_score)
