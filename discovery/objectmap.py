@@ -4,7 +4,9 @@ A cluster's members are views of (mostly) one object; their foreground depth poi
 the world by their frames' poses are that object's points. Stray points (a background pixel at
 a box's edge, a view with a poor pose) are removed by Open3D's statistical outlier filter and by
 keeping the largest DBSCAN component. Instances split across clusters (the paper saw it) meet
-again in the map: objects whose boxes overlap are merged.
+again in the map: objects whose boxes nearly coincide (3D IoU) are merged. Not a box inside a
+larger one: a small object's cluster beside a patch of shelf or wall that another cluster holds
+lies inside that cluster's box, and would vanish into it.
 """
 
 from __future__ import annotations
@@ -86,10 +88,10 @@ def geometry_of(points_m: np.ndarray) -> Geometry | None:
 
 
 def overlap(a: Geometry, b: Geometry) -> float:
-    """Shared volume of the two axis-aligned boxes over the smaller box's volume (0..1)."""
+    """Intersection over union of the two axis-aligned boxes' volumes (0..1)."""
     side = np.minimum(a.aabb_max_m, b.aabb_max_m) - np.maximum(a.aabb_min_m, b.aabb_min_m)
     shared = float(np.prod(np.clip(side, 0, None)))
-    return shared / min(a.volume_m3, b.volume_m3)
+    return shared / (a.volume_m3 + b.volume_m3 - shared)
 
 
 def merged_groups(shapes: list[Geometry], min_overlap: float) -> list[list[int]]:

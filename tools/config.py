@@ -596,10 +596,10 @@ class ObjectMapConfig(Section):
         0.6, gt=0, description="Objects with a longer side are dropped (not household objects, m)."
     )
     merge_overlap: float = Field(
-        0.5,
+        0.3,
         gt=0,
         le=1,
-        description="Objects merge when their boxes share this much of the smaller box's volume.",
+        description="Objects merge where their axis-aligned boxes' 3D IoU is this or more.",
     )
     moved_max_embedding_distance: float = Field(
         0.8, gt=0, le=2, description="ssod moved: farthest mean embeddings of one object's views."

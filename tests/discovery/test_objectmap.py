@@ -48,12 +48,22 @@ def test_overlapping_objects_merge_transitively_and_apart_ones_do_not():
     rng = np.random.default_rng(2)
     a = geometry_of(_cube(rng, [0, 0, 0]))
     b = geometry_of(_cube(rng, [0.02, 0, 0]))  # the same object seen from another cluster
-    c = geometry_of(_cube(rng, [0.06, 0, 0]))  # overlaps b enough, a less
+    c = geometry_of(_cube(rng, [0.06, 0, 0]))  # overlaps b enough (IoU ~0.43), a less (~0.25)
     far = geometry_of(_cube(rng, [1, 1, 0]))
-    assert overlap(a, b) > 0.7 and overlap(a, far) == 0.0
-    assert merged_groups([a, far, b], 0.5) == [[0, 2], [1]]
-    assert merged_groups([a, b, c, far], 0.5) == [[0, 1, 2], [3]]
-    assert merged_groups([a, far], 0.5) == [[0], [1]]
+    assert overlap(a, b) == pytest.approx(0.08 / 0.12, abs=0.03) and overlap(a, far) == 0.0
+    assert overlap(a, c) < 0.3 < overlap(b, c)
+    assert merged_groups([a, far, b], 0.3) == [[0, 2], [1]]
+    assert merged_groups([a, b, c, far], 0.3) == [[0, 1, 2], [3]]
+    assert merged_groups([a, c], 0.3) == [[0], [1]]
+    assert merged_groups([a, far], 0.3) == [[0], [1]]
+
+
+def test_a_small_object_inside_a_larger_box_is_not_merged_into_it():
+    rng = np.random.default_rng(4)
+    small = geometry_of(_cube(rng, [0, 0, 0], side=0.1))
+    patch = geometry_of(_cube(rng, [0.05, 0, 0], side=0.4))  # e.g. a patch of shelf behind it
+    assert overlap(small, patch) == pytest.approx(0.1**3 / 0.4**3, abs=0.01)
+    assert merged_groups([small, patch], 0.3) == [[0], [1]]
 
 
 def test_nearest_centroid_errors():

@@ -36,10 +36,10 @@ def test_clusters_whose_union_is_not_object_sized_stay_apart():
     rng = np.random.default_rng(1)
     raw = {
         3: [_box(rng, [0, 0, 0], [0.5, 0.1, 0.1])],
-        4: [_box(rng, [0.3, 0, 0], [0.5, 0.1, 0.1])],  # overlaps 3 by 40%; together 0.8 m
+        4: [_box(rng, [0.3, 0, 0], [0.5, 0.1, 0.1])],  # IoU 0.25 with 3; together 0.8 m
         5: [_box(rng, [2, 0, 0], [0.1, 0.1, 0.1], 20)],  # under min_points
     }
-    cfg = ObjectMapConfig(merge_overlap=0.3)
+    cfg = ObjectMapConfig(merge_overlap=0.2)
     groups, oversized = object_groups(_shapes(raw), raw, cfg)
     assert [g for g, _ in groups] == [[3], [4]] and oversized == []
 
