@@ -220,12 +220,14 @@ def coarse_icp(
     distances_m: tuple[float, ...] = (0.4, 0.2, 0.1),
     voxel_m: float = 0.04,
     cloud_of: Callable[[PreparedFrame, float], o3d.geometry.PointCloud] | None = None,
+    relative_change: float = 1e-6,
 ) -> tuple[np.ndarray, float]:
     """Point-to-plane ICP of two prepared frames' depth, with shrinking correspondence gates.
 
     Returns ``T_target_source`` and its fitness (share of source points within 2 voxels).
     ``cloud_of`` (default ``prepared_cloud``) lets a caller that registers one frame many times
-    make its cloud once.
+    make its cloud once. Each gate stops at ``relative_change`` of fitness and RMSE (Open3D's
+    default 1e-6) or after 30 iterations.
 
     For loop candidates whose guess is tens of centimetres off, beyond what image alignment
     converges from; the result is a start for it, not an answer.
@@ -239,7 +241,7 @@ def coarse_icp(
     for distance in distances_m:
         T = reg.registration_icp(
             src, tgt, distance, T, reg.TransformationEstimationPointToPlane(),
-            reg.ICPConvergenceCriteria(max_iteration=30),
+            reg.ICPConvergenceCriteria(relative_change, relative_change, max_iteration=30),
         ).transformation  # fmt: skip
     fitness = reg.evaluate_registration(src, tgt, 2 * voxel_m, T).fitness
     return orthonormalized(np.array(T)), float(fitness)

@@ -40,6 +40,7 @@ class LoopSettings:
     per_keyframe: int = 2
     min_fitness: float = 0.6
     icp_min_fitness: float = 0.5
+    icp_relative_change: float = 1e-4
     global_attempts: int = 3
     max_correction_m: float = 0.75
     point_sigma_m: float = 1.0
@@ -258,7 +259,9 @@ def _verified_loop(
     if best is None or best.fitness < loops.min_fitness:
         # Drift put the guess too far for image alignment: let the geometry pull it in first,
         # and believe it where image alignment from there agrees (two methods, one answer).
-        start, fitness = coarse_icp(prep_a, prep_b, guess, cloud_of=clouds)
+        start, fitness = coarse_icp(
+            prep_a, prep_b, guess, cloud_of=clouds, relative_change=loops.icp_relative_change
+        )
         if fitness < loops.icp_min_fitness:
             if budget[0] <= 0:
                 return None

@@ -241,6 +241,14 @@ class GraphConfig(Section):
     loop_icp_min_fitness: float = Field(
         0.5, ge=0, le=1, description="Fitness at which ICP's answer may seed a loop's check."
     )
+    loop_icp_relative_change: float = Field(
+        1e-4,
+        gt=0,
+        description="A loop's ICP stops at this relative change of fitness and RMSE (Open3D's"
+        " criteria; its answer only seeds the RGB-D check, which must agree). Chosen on tuning"
+        " worlds 13-16's tours: 1e-6 (Open3D's default) gave ATE within 0.1 mm, the loops 11-24 %"
+        " slower.",
+    )
     loop_global_attempts: int = Field(
         3, ge=0, description="Global registrations (FPFH + RANSAC) tried per run for far loops."
     )

@@ -63,6 +63,7 @@ def graph_settings(cfg: MappingConfig) -> tuple[GraphSettings, LoopSettings]:
         per_keyframe=g.loops_per_keyframe,
         min_fitness=g.loop_min_fitness,
         icp_min_fitness=g.loop_icp_min_fitness,
+        icp_relative_change=g.loop_icp_relative_change,
         global_attempts=g.loop_global_attempts,
         max_correction_m=g.loop_max_correction_m,
         point_sigma_m=g.loop_point_sigma_m,

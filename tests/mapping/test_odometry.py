@@ -121,6 +121,9 @@ def test_kiss_pair_and_coarse_icp_pull_in_an_offset_guess(tour):
     guess = true @ make_T(np.eye(3), [0.15, 0.0, 0.1])
     T, fitness = coarse_icp(odo.prepare(b), odo.prepare(a), guess)
     assert _error(T, true)[0] < 0.03 and fitness > 0.5
+    # Loop verification's looser stop (LoopSettings.icp_relative_change) pulls it in as far.
+    loose, loose_fitness = coarse_icp(odo.prepare(b), odo.prepare(a), guess, relative_change=1e-4)
+    assert _error(loose, true)[0] < 0.03 and loose_fitness > 0.5
 
 
 def test_policy_tracks_the_tour(tour):
