@@ -1,8 +1,9 @@
 """One sequence type for every dataset: readers parse their metadata into it, it streams frames.
 
 A reader (TUM, AVD, ...) only parses file lists, poses and annotations into ``FrameRecord``s;
-``Sequence`` loads the images lazily, one frame at a time, checks them and rectifies them, so a
-long recording never sits in memory and every dataset behaves alike downstream.
+``Sequence`` loads the images lazily, one frame at a time (a pass over them reads a couple ahead
+in a thread), checks them and rectifies them, so a long recording never sits in memory and every
+dataset behaves alike downstream.
 """
 
 from __future__ import annotations
