@@ -10,9 +10,8 @@ from __future__ import annotations
 
 from collections import deque
 from collections.abc import Iterable, Iterator, Mapping
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
-from itertools import islice
 from pathlib import Path
 
 import numpy as np
@@ -70,22 +69,40 @@ class Sequence:
         return self.frames()
 
     def frames(self, indices: Iterable[int] | None = None, ahead: int = 2) -> Iterator[Frame]:
-        """The frames at ``indices`` (every frame by default) in their order, read up to
-        ``ahead`` frames before they are wanted.
+        """The frames at ``indices`` (every frame by default) in their order; while the caller
+        works on one, up to ``ahead`` of the next are read (0: none).
 
         Decoding a frame's PNGs is as much work as a mapping step on it, and OpenCV lets go of
         the interpreter while it decodes: one reader thread keeps a second core on it while the
-        caller works. The frames and any error reading one arrive as ``frame`` gives them, in
-        order; frames read ahead of a consumer that stops are dropped.
+        caller works. The frames and any error, reading one or drawing the next index, arrive
+        where the old one-by-one loop met them; frames read ahead of a consumer that stops are
+        dropped.
         """
+        if ahead < 0:
+            raise ValueError(f"ahead must be 0 or more, got {ahead}")
         order = iter(range(len(self)) if indices is None else indices)
         with ThreadPoolExecutor(max_workers=1, thread_name_prefix="ssod-reader") as reader:
-            pending = deque(reader.submit(self.frame, i) for _, i in zip(range(ahead + 1), order))
+            pending: deque[Future] = deque()
+
+            def request() -> None:
+                try:
+                    index = next(order)
+                except StopIteration:
+                    return
+                except Exception as error:  # raised where its frame would have been
+                    failed: Future = Future()
+                    failed.set_exception(error)
+                    pending.append(failed)
+                    return
+                pending.append(reader.submit(self.frame, index))
+
             try:
+                for _ in range(ahead + 1):
+                    request()
                 while pending:
                     frame = pending.popleft().result()
-                    pending.extend(reader.submit(self.frame, i) for i in islice(order, 1))
                     yield frame
+                    request()
             finally:
                 for future in pending:
                     future.cancel()

@@ -14,7 +14,8 @@ from __future__ import annotations
 import functools
 import time
 from collections import Counter
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -80,8 +81,10 @@ def estimate_poses(
     graph: GraphSettings = GraphSettings(),
     loops: LoopSettings = LoopSettings(),
     progress: Callable[[int, int], None] | None = None,
+    workers: int = 1,
 ) -> PoseEstimate:
-    """Poses of every frame of ``seq`` by ``mode`` (see the module docstring)."""
+    """Poses of every frame of ``seq`` by ``mode`` (see the module docstring); ``workers``
+    threads register independent pairs at once (a grid scan's moves, a tour's local edges)."""
     if mode not in MODES:
         raise ValueError(f"unknown pose mode {mode!r}; use one of {', '.join(MODES)}")
     if mode == "gt":
@@ -91,7 +94,7 @@ def estimate_poses(
     if mode == "refine" and not seq.has_poses:
         raise InputError(seq.path, "--poses refine needs given poses, and this sequence has none")
     if is_grid_scan(seq):  # in refine mode the given poses only place the scan (see below)
-        estimate = estimate_grid_poses(seq, policy, graph, progress)
+        estimate = estimate_grid_poses(seq, policy, graph, progress, workers)
         return estimate if mode == "estimate" else _in_given_frame(seq, estimate)
     clock = time.perf_counter()
     odometry, keyframes, kept, sources, lost = _odometry(seq, mode, policy, graph, progress)
@@ -99,15 +102,23 @@ def estimate_poses(
     clock = time.perf_counter()
     candidates = _loop_candidates(odometry, keyframes, loops)
     edges = _odometry_edges(odometry, keyframes, graph)
-    edges += _local_edges(policy, keyframes, kept, odometry, loops)
+    edges += _local_edges(policy, keyframes, kept, odometry, loops, workers)
     accepted, rejected = [], 0
     budget = [loops.global_attempts]
     # A keyframe meets several candidates in a row (the later one's nearest earlier ones): its
     # ICP cloud is made once while it is in use.
     clouds = functools.lru_cache(maxsize=64)(prepared_cloud)
-    for i, j in candidates:
-        edge = _verified_loop(
-            policy, keyframes[i], keyframes[j], kept, odometry, loops, budget, clouds
+
+    def near(pair: tuple[int, int]):
+        return _near_loop(policy, keyframes[pair[0]], keyframes[pair[1]], kept, odometry, loops,
+                          clouds)  # fmt: skip
+
+    # The global registrations' budget goes to the first far candidates, in candidate order.
+    for (i, j), found in zip(candidates, in_order(near, candidates, workers)):
+        edge = (
+            _far_loop(policy, keyframes[i], keyframes[j], kept, odometry, loops, budget)
+            if found is FAR
+            else found
         )
         if edge is None:
             rejected += 1
@@ -215,36 +226,51 @@ def _odometry_edges(odometry, keyframes, graph: GraphSettings) -> list[posegraph
     ]
 
 
-def _local_edges(policy, keyframes, kept, odometry, loops: LoopSettings):
+def _local_edges(policy, keyframes, kept, odometry, loops: LoopSettings, workers: int = 1):
     """Edges from each keyframe to the ones 2 and 3 before it, where registration holds.
 
     Chained odometry is a random walk: during a turn in place, keyframes 10 degrees apart
     still overlap with those two or three back, and tying them damps the walk.
     """
-    out = []
-    for n, a in enumerate(keyframes):
-        for back in (2, 3):
-            if n - back < 0:
-                continue
-            b = keyframes[n - back]
-            guess = inverse(odometry[b]) @ odometry[a]
-            step = _best_registration(policy, kept[a], kept[b], guess)
-            if (
-                step is None
-                or step.fitness < loops.min_fitness
-                or not _agree(step.T_target_source, guess, 0.1, 5.0)
-            ):
-                continue
-            info = policy.rgbd.information(kept[a], kept[b], step.T_target_source)
-            if np.linalg.matrix_rank(info) < 6:
-                continue
-            out.append(
-                posegraph.PoseEdge(
-                    i=b, j=a, T_i_j=step.T_target_source, information=info / loops.point_sigma_m**2,
-                    kind="odometry", robust=True,
-                )
-            )  # fmt: skip
-    return out
+
+    def edge(pair: tuple[int, int]) -> posegraph.PoseEdge | None:
+        b, a = pair
+        guess = inverse(odometry[b]) @ odometry[a]
+        step = _best_registration(policy, kept[a], kept[b], guess)
+        if (
+            step is None
+            or step.fitness < loops.min_fitness
+            or not _agree(step.T_target_source, guess, 0.1, 5.0)
+        ):
+            return None
+        info = policy.rgbd.information(kept[a], kept[b], step.T_target_source)
+        if np.linalg.matrix_rank(info) < 6:
+            return None
+        return posegraph.PoseEdge(
+            i=b, j=a, T_i_j=step.T_target_source, information=info / loops.point_sigma_m**2,
+            kind="odometry", robust=True,
+        )  # fmt: skip
+
+    pairs = [(keyframes[n - back], a) for n, a in enumerate(keyframes) for back in (2, 3)
+             if n - back >= 0]  # fmt: skip
+    return [e for e in in_order(edge, pairs, workers) if e is not None]
+
+
+def in_order(fn: Callable, items: Iterable, workers: int) -> list:
+    """``[fn(x) for x in items]``, computed by ``workers`` threads at once where more than one.
+
+    Open3D's registrations let go of the interpreter and keep no state between calls (each on
+    one thread, `mapping.pose_threads`): pairs registered side by side give the bits they give
+    one after another, in the order asked.
+    """
+    items = list(items)
+    if workers <= 1 or len(items) <= 1:
+        return [fn(x) for x in items]
+    with ThreadPoolExecutor(max_workers=workers, thread_name_prefix="ssod-register") as pool:
+        return list(pool.map(fn, items))
+
+
+FAR = "far"  # a loop candidate beyond ICP's reach from odometry's guess
 
 
 def _verified_loop(
@@ -253,6 +279,14 @@ def _verified_loop(
 ):  # fmt: skip
     """A loop edge b -> a (``T_b_a``) if registration confirms the two keyframes overlap;
     ``clouds`` makes a keyframe's ICP cloud (``prepared_cloud`` or a cache of it)."""
+    found = _near_loop(policy, a, b, kept, odometry, loops, clouds)
+    return _far_loop(policy, a, b, kept, odometry, loops, budget) if found is FAR else found
+
+
+def _near_loop(policy: OdometryPolicy, a: int, b: int, kept, odometry, loops: LoopSettings,
+               clouds: Callable = prepared_cloud):  # fmt: skip
+    """The loop edge b -> a from odometry's guess, None where registration refutes it, ``FAR``
+    where ICP finds no overlap from the guess (a case for ``_far_loop``)."""
     prep_a, prep_b = kept[a], kept[b]
     guess = inverse(odometry[b]) @ odometry[a]
     best = _best_registration(policy, prep_a, prep_b, guess)
@@ -263,19 +297,39 @@ def _verified_loop(
             prep_a, prep_b, guess, cloud_of=clouds, relative_change=loops.icp_relative_change
         )
         if fitness < loops.icp_min_fitness:
-            if budget[0] <= 0:
-                return None
-            # Drift beyond ICP's reach: global registration (FPFH features, RANSAC), no guess;
-            # costly, so a few per run.
-            budget[0] -= 1
-            start, fitness = _global_start(prep_a, prep_b)
-        best = _best_registration(policy, prep_a, prep_b, start)
-        if (
-            best is None
-            or fitness < loops.icp_min_fitness
-            or not _agree(best.T_target_source, start)
-        ):
-            return None
+            return FAR
+        best = _confirmed(policy, prep_a, prep_b, start, fitness, loops)
+    return None if best is None else _loop_edge(policy, a, b, prep_a, prep_b, guess, best, loops)
+
+
+def _far_loop(policy: OdometryPolicy, a: int, b: int, kept, odometry, loops: LoopSettings,
+              budget: list[int]):  # fmt: skip
+    """The loop edge b -> a by global registration (FPFH features, RANSAC, no guess) while
+    ``budget`` lasts (costly: a few per run), else None."""
+    if budget[0] <= 0:
+        return None
+    budget[0] -= 1
+    prep_a, prep_b = kept[a], kept[b]
+    start, fitness = _global_start(prep_a, prep_b)
+    best = _confirmed(policy, prep_a, prep_b, start, fitness, loops)
+    if best is None:
+        return None
+    guess = inverse(odometry[b]) @ odometry[a]
+    return _loop_edge(policy, a, b, prep_a, prep_b, guess, best, loops)
+
+
+def _confirmed(policy: OdometryPolicy, prep_a, prep_b, start, fitness: float, loops: LoopSettings):
+    """Image alignment from a geometric ``start`` (of ``fitness``), where the two agree."""
+    best = _best_registration(policy, prep_a, prep_b, start)
+    if best is None or fitness < loops.icp_min_fitness or not _agree(best.T_target_source, start):
+        return None
+    return best
+
+
+def _loop_edge(policy: OdometryPolicy, a: int, b: int, prep_a, prep_b, guess, best,
+               loops: LoopSettings):  # fmt: skip
+    """The edge of a confirmed registration ``best``, None where it corrects odometry's
+    ``guess`` too far or does not constrain every direction."""
     correction = inverse(guess) @ best.T_target_source
     if np.linalg.norm(correction[:3, 3]) > loops.max_correction_m:
         return None
@@ -349,29 +403,32 @@ def estimate_grid_poses(
     policy: OdometryPolicy,
     graph: GraphSettings = GraphSettings(),
     progress: Callable[[int, int], None] | None = None,
+    workers: int = 1,
 ) -> PoseEstimate:
     """Poses of a grid scan from its move pointers: every move registered from its nominal
-    motion, a spanning tree for initial values, all moves as edges of one pose graph."""
+    motion (``workers`` at once), a spanning tree for initial values, all moves as edges of one
+    pose graph."""
     clock = time.perf_counter()
     prepared = []
     for i, frame in enumerate(seq):
         prepared.append(policy.rgbd.prepare(frame))
         if progress:
             progress(i + 1, len(seq))
-    measured: dict[tuple[int, int], posegraph.PoseEdge] = {}
-    sources: Counter = Counter()
-    # A frame takes part in several steps: its ICP cloud is made once (PreparedFrame hashes by
-    # identity).
-    clouds = functools.cache(prepared_cloud)
+    moves: dict[tuple[int, int], tuple[int, int, str]] = {}
     for a, links in seq.adjacency.items():
         for link in links:
-            key = (min(a, link.index), max(a, link.index))
-            if key in measured:
-                continue
-            edge = _move_edge(policy, prepared, a, link.index, nominal_move(link.move), graph,
-                              clouds)  # fmt: skip
-            sources["registered" if edge.kind == "odometry" else "nominal"] += 1
-            measured[key] = edge
+            moves.setdefault((min(a, link.index), max(a, link.index)), (a, link.index, link.move))
+    # A frame takes part in several steps: its ICP cloud is made once (PreparedFrame hashes by
+    # identity; two threads asking at once may both make it, the same points).
+    clouds = functools.cache(prepared_cloud)
+
+    def edge(move: tuple[int, int, str]) -> posegraph.PoseEdge:
+        a, b, name = move
+        return _move_edge(policy, prepared, a, b, nominal_move(name), graph, clouds)
+
+    measured = dict(zip(moves, in_order(edge, moves.values(), workers)))
+    sources = Counter("registered" if e.kind == "odometry" else "nominal"
+                      for e in measured.values())  # fmt: skip
     seconds = {"odometry": time.perf_counter() - clock}
     clock = time.perf_counter()
     registered = [e for e in measured.values() if e.kind == "odometry"]

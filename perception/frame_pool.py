@@ -47,8 +47,9 @@ def shared_cores() -> int | None:
 
 
 def pool_workers(configured: int) -> int:
-    """The processes to propose with: ``configured`` (0: every core this process may run
-    on), never more than the cores it shares (``share_cores``)."""
+    """The workers a stage may run at once (the proposal processes, the mapping stage's
+    registration threads): ``configured`` (0: every core this process may run on), never more
+    than the cores it shares (``share_cores``)."""
     wanted = configured or available_cores()
     return max(1, min(wanted, _cores_shared or wanted))
 

@@ -246,7 +246,7 @@ class GraphConfig(Section):
         gt=0,
         description="A loop's ICP stops at this relative change of fitness and RMSE (Open3D's"
         " criteria; its answer only seeds the RGB-D check, which must agree). Chosen on tuning"
-        " worlds 13-16's tours: 1e-6 (Open3D's default) gave ATE within 0.1 mm, the loops 11-24 %"
+        " worlds 13-16's tours: 1e-6 (Open3D's default) gave ATE within 0.1 mm, the loops 12-32 %"
         " slower.",
     )
     loop_global_attempts: int = Field(
@@ -448,6 +448,13 @@ class MappingConfig(Section):
         description="Open3D threads while poses are estimated and maps aligned: 1 makes them"
         " bit-identical run to run (its parallel ICP and odometry sum in the order threads"
         " finish); 0 = every core, faster, not reproducible.",
+    )
+    pose_workers: int = Field(
+        0,
+        ge=0,
+        description="Threads registering independent pairs at once (a grid scan's moves, a"
+        " tour's local edges), each with pose_threads of Open3D's; the poses are the same bits"
+        " for any count. 0 = every core this process may use.",
     )
     odometry: OdometryConfig = Field(default_factory=OdometryConfig)
     graph: GraphConfig = Field(default_factory=GraphConfig)

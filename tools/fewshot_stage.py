@@ -562,8 +562,9 @@ def draw_detections(
 
     folder.mkdir(parents=True, exist_ok=True)
     labels, scores = found.instance, found.score
-    for f in range(len(seq)):
-        image = np.ascontiguousarray(seq.frame(f).rgb[:, :, ::-1])
+    for frame in seq:
+        f = frame.index
+        image = np.ascontiguousarray(frame.rgb[:, :, ::-1])
         for i in np.flatnonzero(found.frame == f):
             if scores[i] < min_score:
                 continue

@@ -57,14 +57,14 @@ def scan_detections(
     """The detector run over every frame of ``seq``."""
     model.to(device).eval()
     frames, boxes, labels, scores = [], [], [], []
-    for f in range(len(seq)):
-        b, c, s = detections(model, seq.frame(f).rgb, device)
-        frames.append(np.full(len(b), f, np.int64))
+    for frame in seq:
+        b, c, s = detections(model, frame.rgb, device)
+        frames.append(np.full(len(b), frame.index, np.int64))
         boxes.append(b.reshape(-1, 4))
         labels.append(c)
         scores.append(s)
         if progress:
-            progress("frcnn", f + 1, len(seq))
+            progress("frcnn", frame.index + 1, len(seq))
     return coco.Detections(
         np.concatenate(frames),
         np.concatenate(boxes).astype(np.float32),

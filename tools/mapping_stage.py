@@ -25,6 +25,7 @@ from mapping.slam import GraphSettings, LoopSettings, PoseEstimate, estimate_pos
 from mapping.threads import open3d_threads
 from mapping.trajectory import evaluate, plot_trajectories, write_kitti, write_tum
 from mapping.tsdf import TsdfMap
+from perception.frame_pool import pool_workers
 from tools.config import MappingConfig, SsodConfig
 from tools.runs import finite, start_run, write_config, write_metrics
 
@@ -108,6 +109,7 @@ def run(seq: Sequence, out: Path, config: SsodConfig, progress: Progress | None 
             graph,
             loops,
             progress=(lambda i, n: progress("poses", i, n)) if progress else None,
+            workers=pool_workers(cfg.pose_workers),
         )
     seconds["poses"] = time.perf_counter() - started
     posed = [p for p in estimate.poses if p is not None]

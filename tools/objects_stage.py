@@ -167,9 +167,9 @@ def object_groups(
     """The objects as (clusters, shape) from each cluster's cleaned ``shapes`` and ``raw``
     points, and the clusters dropped as not object-sized.
 
-    Furniture and walls leave before the merge: an object on a shelf lies inside the shelf's
-    box and would merge into it. Clusters whose fused points are not object-sized stay the
-    objects they were."""
+    Furniture and walls leave before the merge: they are not objects of the map, and an object
+    merged with one would not be object-sized. Clusters whose fused points are not object-sized
+    stay the objects they were."""
     sized = {c: g for c, g in shapes.items() if _object_sized(g, cfg)}
     enough = {c for c, g in shapes.items() if g is not None and len(g.points_m) >= cfg.min_points}
     oversized = sorted(enough - set(sized))

@@ -234,8 +234,8 @@ def depth_views(seq: Sequence, poses, width: int, progress: Progress | None = No
 
 
 def iter_depth_views(seq: Sequence, poses, width: int, progress: Progress | None = None):
-    """Each frame's ``DepthView`` at ``width`` px with its pose (None: unposed), read one at a
-    time; ``progress("depth", n, frames)`` after each."""
+    """Each frame's ``DepthView`` at ``width`` px with its pose (None: unposed), read in turn
+    (a couple ahead); ``progress("depth", n, frames)`` after each."""
     for frame in seq:
         yield DepthView.of(frame.depth_m, frame.intrinsics, poses[frame.index], width)
         if progress:
@@ -251,16 +251,19 @@ def posed_box_points(
     ``foreground_m``); ``progress(task, n, frames)`` after each frame."""
     frames = np.unique(table.frame[wanted])
     reads = seq.frames(int(f) for f in frames if poses[f] is not None)
-    for n, f in enumerate(frames):
-        T = poses[f]
-        if T is not None:
-            ids = table.ids_of(int(f))
-            ids = ids[wanted[ids]]
-            frame = next(reads)
-            view = DepthView.of(frame.depth_m, frame.intrinsics, T, width)
-            yield frame, T, ids, BoxPoints(view, table.boxes_xyxy_px[ids], foreground_m)
-        if progress:
-            progress(task, n + 1, len(frames))
+    try:
+        for n, f in enumerate(frames):
+            T = poses[f]
+            if T is not None:
+                ids = table.ids_of(int(f))
+                ids = ids[wanted[ids]]
+                frame = next(reads)  # the posed frames, in this order
+                view = DepthView.of(frame.depth_m, frame.intrinsics, T, width)
+                yield frame, T, ids, BoxPoints(view, table.boxes_xyxy_px[ids], foreground_m)
+            if progress:
+                progress(task, n + 1, len(frames))
+    finally:  # an error here would keep the reader (and its frames) alive in the traceback
+        reads.close()
 
 
 def candidate_pairs(views, cfg: PerceptionConfig) -> np.ndarray:

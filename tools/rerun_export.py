@@ -47,9 +47,10 @@ def write_rrd(run: Path, out: Path, config: SsodConfig, every: int = 1, progress
         _log_static(rec, rr, run, poses)
         # A frame without a pose would show at the last posed frame's place: left out.
         frames = [i for i in range(0, len(seq), max(1, every)) if poses[i] is not None]
-        for n, i in enumerate(frames):
+        for n, frame in enumerate(seq.frames(frames)):
+            i = frame.index
             rec.set_time("frame", sequence=i)
-            _log_frame(rec, rr, seq, i, poses[i], table, cluster)
+            _log_frame(rec, rr, frame, poses[i], table, cluster)
             if progress:
                 progress("rerun", n + 1, len(frames))
         rec.flush()
@@ -87,10 +88,10 @@ def _log_static(rec, rr, run: Path, poses) -> None:
                 static=True)  # fmt: skip
 
 
-def _log_frame(rec, rr, seq, i: int, T_world_cam, table, cluster) -> None:
+def _log_frame(rec, rr, frame, T_world_cam, table, cluster) -> None:
     import cv2
 
-    frame = seq.frame(i)
+    i = frame.index
     k = frame.intrinsics
     camera = "world/camera"
     rec.log(camera, rr.Transform3D(translation=T_world_cam[:3, 3], mat3x3=T_world_cam[:3, :3]))

@@ -1,9 +1,11 @@
 from __future__ import annotations
 
 import threading
+import time
 from itertools import islice
 
 import numpy as np
+import pytest
 
 from mapping.tum import read_tum
 from tests.mapping.builders import raises_input_error, write_tum
@@ -54,3 +56,36 @@ def test_a_consumer_that_stops_leaves_no_reader_behind(tmp_path):
     assert not _readers()
     assert next(iter(seq)).index == 0  # an abandoned iterator is closed when collected
     assert not _readers()
+
+
+def test_an_error_drawing_the_next_index_arrives_after_the_frames_before_it(tmp_path):
+    seq = read_tum(write_tum(tmp_path, rgb_times=TIMES))
+
+    def indices():
+        yield from (0, 1, 2)
+        raise KeyError("no pose for frame 3")
+
+    frames = seq.frames(indices(), ahead=2)
+    assert [f.index for f in islice(frames, 3)] == [0, 1, 2]
+    with pytest.raises(KeyError, match="no pose"):
+        next(frames)
+    assert not _readers()
+
+
+def test_ahead_bounds_the_frames_read_before_they_are_wanted(tmp_path):
+    seq = read_tum(write_tum(tmp_path, rgb_times=TIMES))
+    asked: list[int] = []
+    read = seq.frame
+    seq.frame = lambda i: (asked.append(i), read(i))[1]
+    for ahead in (0, 2):
+        asked.clear()
+        frames = seq.frames(ahead=ahead)
+        assert next(frames).index == 0
+        deadline = time.monotonic() + 5
+        while len(asked) < ahead + 1 and time.monotonic() < deadline:
+            time.sleep(0.01)
+        time.sleep(0.1)  # room for a read too many
+        assert asked == list(range(ahead + 1))  # frame 0 and the `ahead` after it
+        frames.close()
+    with pytest.raises(ValueError, match="ahead"):
+        next(seq.frames(ahead=-1))

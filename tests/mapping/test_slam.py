@@ -11,7 +11,8 @@ from scipy.spatial.transform import Rotation
 from mapping.geometry import make_T
 from mapping.odometry import KissOdometry, OdometryPolicy, RgbdOdometry
 from mapping.readers import open_sequence
-from mapping.slam import estimate_poses
+from mapping.slam import estimate_poses, in_order
+from mapping.threads import open3d_threads
 from mapping.trajectory import evaluate
 
 
@@ -87,6 +88,33 @@ def test_grid_scan_poses_from_move_pointers(exact_world):
     assert all(p is not None for p in est.poses)
     assert est.odometry_sources.get("registered", 0) > len(seq) // 2
     assert _ate(seq, est.poses) < 0.05
+
+
+@pytest.mark.parametrize("capture", ["grid_1", "trajectory_1"])
+def test_pairs_registered_side_by_side_give_the_same_poses_bit_for_bit(exact_world, capture):
+    seq = open_sequence(exact_world / capture)
+    with open3d_threads(1):
+        one = estimate_poses(seq, "estimate", _policy(), workers=1)
+        two = estimate_poses(seq, "estimate", _policy(), workers=2)
+    assert all(np.array_equal(a, b) for a, b in zip(one.poses, two.poses, strict=True))
+    assert one.odometry_sources == two.odometry_sources
+    assert one.loops_accepted == two.loops_accepted
+
+
+def test_in_order_keeps_the_order_asked_whatever_finishes_first():
+    import threading
+    import time
+
+    names = set()
+
+    def slow_first(x: int) -> int:
+        names.add(threading.current_thread().name)
+        time.sleep(0.05 if x == 0 else 0.0)
+        return x * 10
+
+    assert in_order(slow_first, range(6), workers=2) == [0, 10, 20, 30, 40, 50]
+    assert any(n.startswith("ssod-register") for n in names)
+    assert in_order(slow_first, [3], workers=2) == [30]
 
 
 def test_a_loop_far_beyond_the_guess_is_found_by_global_registration(exact_world):

@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from discovery.objectmap import geometry_of
+from discovery.objectmap import geometry_of, merged_groups
 from tools.config import ObjectMapConfig, SsodConfig
 from tools.objects_stage import object_groups, place_evidences
 
@@ -19,7 +19,7 @@ def _shapes(raw):
     return {c: geometry_of(np.concatenate(p)) for c, p in raw.items()}
 
 
-def test_a_shelf_is_dropped_before_it_can_swallow_the_object_on_it():
+def test_a_shelf_is_dropped_and_the_object_on_it_kept_whole():
     rng = np.random.default_rng(0)
     raw = {
         0: [_box(rng, [0, 0, 0.5], [1.2, 0.4, 1.0], 20000)],  # a shelf
@@ -40,7 +40,9 @@ def test_clusters_whose_union_is_not_object_sized_stay_apart():
         5: [_box(rng, [2, 0, 0], [0.1, 0.1, 0.1], 20)],  # under min_points
     }
     cfg = ObjectMapConfig(merge_overlap=0.2)
-    groups, oversized = object_groups(_shapes(raw), raw, cfg)
+    shapes = _shapes(raw)
+    assert merged_groups([shapes[3], shapes[4]], cfg.merge_overlap) == [[0, 1]]  # they would merge
+    groups, oversized = object_groups(shapes, raw, cfg)
     assert [g for g, _ in groups] == [[3], [4]] and oversized == []
 
 
