@@ -84,7 +84,8 @@ def estimate_poses(
     workers: int = 1,
 ) -> PoseEstimate:
     """Poses of every frame of ``seq`` by ``mode`` (see the module docstring); ``workers``
-    threads register independent pairs at once (a grid scan's moves, a tour's local edges)."""
+    threads register independent pairs at once (a grid scan's moves, a tour's local edges and
+    its loop checks from odometry's guess)."""
     if mode not in MODES:
         raise ValueError(f"unknown pose mode {mode!r}; use one of {', '.join(MODES)}")
     if mode == "gt":
@@ -259,9 +260,11 @@ def _local_edges(policy, keyframes, kept, odometry, loops: LoopSettings, workers
 def in_order(fn: Callable, items: Iterable, workers: int) -> list:
     """``[fn(x) for x in items]``, computed by ``workers`` threads at once where more than one.
 
-    Open3D's registrations let go of the interpreter and keep no state between calls (each on
-    one thread, `mapping.pose_threads`): pairs registered side by side give the bits they give
-    one after another, in the order asked.
+    Open3D's registrations (ICP, RGB-D odometry and its information matrix) let go of the
+    interpreter and keep no state between calls; with Open3D held to one thread
+    (`mapping.pose_threads`) pairs registered side by side give the bits they give one after
+    another, in the order asked. (Normal estimation holds the interpreter: clouds are made in
+    turn.)
     """
     items = list(items)
     if workers <= 1 or len(items) <= 1:
@@ -270,7 +273,7 @@ def in_order(fn: Callable, items: Iterable, workers: int) -> list:
         return list(pool.map(fn, items))
 
 
-FAR = "far"  # a loop candidate beyond ICP's reach from odometry's guess
+FAR = object()  # _near_loop's answer for a candidate beyond ICP's reach from odometry's guess
 
 
 def _verified_loop(

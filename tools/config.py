@@ -453,8 +453,9 @@ class MappingConfig(Section):
         0,
         ge=0,
         description="Threads registering independent pairs at once (a grid scan's moves, a"
-        " tour's local edges), each with pose_threads of Open3D's; the poses are the same bits"
-        " for any count. 0 = every core this process may use.",
+        " tour's local edges and its loop checks from odometry's guess), Open3D held to"
+        " pose_threads across them; with pose_threads 1 the poses are the same bits for any"
+        " count. 0 = every core this process may use.",
     )
     odometry: OdometryConfig = Field(default_factory=OdometryConfig)
     graph: GraphConfig = Field(default_factory=GraphConfig)

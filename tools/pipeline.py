@@ -388,7 +388,7 @@ def _die_with_parent(parent: int) -> None:
 
 
 # Fields that change how fast a stage runs, never what it writes: no stage's key holds them.
-SPEED_ONLY = ("perception.proposals.workers",)
+SPEED_ONLY = ("perception.proposals.workers", "mapping.pose_workers")
 
 
 def keyed_config(config: SsodConfig) -> dict:

@@ -90,15 +90,44 @@ def test_grid_scan_poses_from_move_pointers(exact_world):
     assert _ate(seq, est.poses) < 0.05
 
 
-@pytest.mark.parametrize("capture", ["grid_1", "trajectory_1"])
-def test_pairs_registered_side_by_side_give_the_same_poses_bit_for_bit(exact_world, capture):
-    seq = open_sequence(exact_world / capture)
+def test_a_grid_scan_registered_side_by_side_gives_the_same_poses_bit_for_bit(exact_world):
+    seq = open_sequence(exact_world / "grid_1")
     with open3d_threads(1):
         one = estimate_poses(seq, "estimate", _policy(), workers=1)
         two = estimate_poses(seq, "estimate", _policy(), workers=2)
     assert all(np.array_equal(a, b) for a, b in zip(one.poses, two.poses, strict=True))
     assert one.odometry_sources == two.odometry_sources
-    assert one.loops_accepted == two.loops_accepted
+
+
+def test_loop_checks_side_by_side_give_the_same_poses_and_spend_the_budget_in_order(
+    exact_world, monkeypatch
+):
+    import mapping.slam as slam
+
+    seq = open_sequence(exact_world / "trajectory_1")
+    # Loosened so the short tour has loop candidates, some beyond ICP's reach (far).
+    loops = slam.LoopSettings(min_gap_keyframes=2, radius_m=5.0, angle_deg=180.0, per_keyframe=3)
+    far_loop, calls = slam._far_loop, []
+
+    def recorded(policy, a, b, kept, odometry, settings, budget):
+        calls.append((a, b, budget[0]))
+        return far_loop(policy, a, b, kept, odometry, settings, budget)
+
+    monkeypatch.setattr(slam, "_far_loop", recorded)
+    runs = []
+    with open3d_threads(1):
+        for workers in (1, 2):
+            calls.clear()
+            runs.append((estimate_poses(seq, "estimate", _policy(), loops=loops, workers=workers),
+                         list(calls)))  # fmt: skip
+    (one, far_one), (two, far_two) = runs
+    assert all(np.array_equal(a, b) for a, b in zip(one.poses, two.poses, strict=True))
+    assert (one.loops_accepted, one.loops_rejected) == (two.loops_accepted, two.loops_rejected)
+    assert one.loops_accepted > 0 and len(far_one) > loops.global_attempts
+    assert far_one == far_two  # the same far candidates, in candidate order
+    spent = [budget for _, _, budget in far_one]
+    assert spent[: loops.global_attempts] == list(range(loops.global_attempts, 0, -1))
+    assert set(spent[loops.global_attempts :]) == {0}
 
 
 def test_in_order_keeps_the_order_asked_whatever_finishes_first():
