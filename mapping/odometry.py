@@ -17,6 +17,7 @@ as lost.
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -56,9 +57,10 @@ class RgbdOdometry:
     The coarse-to-fine Gauss-Newton loop of ``rgbd_odometry_multi_scale`` (its per-iteration
     solvers, its early exit, its criteria) runs here on a pyramid from ``mapping.pyramid``:
     Open3D's own pyramid does not repeat from run to run (see there). Each frame's pyramid is
-    built once, in ``prepare``; a registration makes its levels' gradients and vertex maps
-    (and moves the levels to the device) itself, so that a kept keyframe holds no more memory
-    than its images.
+    built once, in ``prepare``; its levels' device images, gradients and vertex maps are made
+    when a registration first wants them and kept for the last few levels used (a keyframe is
+    the target of every frame until the next, the current frame the source of several tries),
+    so that a kept keyframe holds no more memory than its images.
     """
 
     def __init__(
@@ -78,6 +80,11 @@ class RgbdOdometry:
         self.depth_diff_m = depth_diff_m
         self.loss = _O.OdometryLossParams(depth_outlier_trunc=depth_diff_m)
         self.device = o3d.core.Device(device)
+        # Levels hash by identity: a cached level is held, so its id is never another's. About
+        # three frames' levels: the keyframe, the previous frame and this one.
+        self._images = functools.lru_cache(maxsize=_LEVELS_KEPT)(self._level_images)
+        self._vertices = functools.lru_cache(maxsize=_LEVELS_KEPT)(self._level_vertices)
+        self._gradients = functools.lru_cache(maxsize=2 * _LEVELS_KEPT)(self._level_gradients)
 
     def prepare(self, frame: Frame) -> PreparedFrame:
         """The frame as the odometry wants it: downscaled, its pyramid built."""
@@ -128,32 +135,40 @@ class RgbdOdometry:
 
         The guess and ``K`` stay on the host, where Open3D's kernels take them on any device.
         """
-        K = o3d.core.Tensor(tgt.K.astype(np.float64))
+        K = _K_tensor(tgt.K)
         trunc, loss = self.depth_diff_m, self.loss
-        source_depth, target_depth = self._image(src.depth_m), self._image(tgt.depth_m)
-        vertices = _vertex_map(source_depth, K)
-        if method == "depth":
-            args = (vertices, _vertex_map(target_depth, K), self._normals(target_depth, K), K)
-            return lambda T: _O.compute_odometry_result_point_to_plane(
-                *args, T, trunc, loss.depth_huber_delta
-            )
-        intensity_dx, intensity_dy = map(self._image, sobel(tgt.intensity))
-        images = (
-            source_depth,
-            target_depth,
-            self._image(src.intensity),
-            self._image(tgt.intensity),
+        (source_depth, source_intensity), (target_depth, target_intensity) = (
+            self._images(src),
+            self._images(tgt),
         )
+        vertices = self._vertices(src)
+        if method == "depth":
+            args = (self._vertices(tgt), self._normals(target_depth, K), K)
+            return lambda T: _O.compute_odometry_result_point_to_plane(
+                vertices, *args, T, trunc, loss.depth_huber_delta
+            )
+        intensity_dx, intensity_dy = self._gradients(tgt, "intensity")
+        images = (source_depth, target_depth, source_intensity, target_intensity)
         if method == "intensity":
             args = (*images, intensity_dx, intensity_dy, vertices, K)
             return lambda T: _O.compute_odometry_result_intensity(
                 *args, T, trunc, loss.intensity_huber_delta
             )
-        depth_dx, depth_dy = map(self._image, sobel(tgt.depth_m))
+        depth_dx, depth_dy = self._gradients(tgt, "depth_m")
         args = (*images, depth_dx, depth_dy, intensity_dx, intensity_dy, vertices, K)
         return lambda T: _O.compute_odometry_result_hybrid(
             *args, T, trunc, loss.depth_huber_delta, loss.intensity_huber_delta
         )
+
+    def _level_images(self, level: PyramidLevel) -> tuple[o3d.core.Tensor, o3d.core.Tensor]:
+        return self._image(level.depth_m), self._image(level.intensity)
+
+    def _level_vertices(self, level: PyramidLevel) -> o3d.core.Tensor:
+        return _vertex_map(self._images(level)[0], _K_tensor(level.K))
+
+    def _level_gradients(self, level: PyramidLevel, image: str) -> tuple[o3d.core.Tensor, ...]:
+        """Sobel ``(d/dx, d/dy)`` of the level's ``image`` (``depth_m`` or ``intensity``)."""
+        return tuple(map(self._image, sobel(getattr(level, image))))
 
     def _image(self, image: np.ndarray) -> o3d.core.Tensor:
         """An HxW float32 image as the HxWx1 tensor on the device that Open3D's kernels take."""
@@ -180,6 +195,14 @@ class RgbdOdometry:
             self.depth_max_m,
         )
         return info.cpu().numpy().astype(np.float64)
+
+
+_LEVELS_KEPT = 12
+
+
+def _K_tensor(K: np.ndarray) -> o3d.core.Tensor:  # noqa: N802, N803
+    """A 3x3 ``K`` as the float64 host tensor Open3D's odometry kernels take."""
+    return o3d.core.Tensor(K.astype(np.float64))
 
 
 def _known_method(method: str) -> str:
