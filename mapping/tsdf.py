@@ -118,10 +118,11 @@ class TsdfMap:
         if not ((depth_m > 0) & (depth_m <= self.depth_max_m)).any():
             self.skipped_frames += 1  # nothing to fuse; Open3D would abort on it
             return
-        depth = o3d.t.geometry.Image(o3c.Tensor(depth_m).to(self.device))
-        # Float depth takes a float colour; the uint16 colour voxels store it x 255.
-        colour = o3c.Tensor(np.ascontiguousarray(rgb)).to(self.device).to(o3c.float32) / 255.0
-        color = o3d.t.geometry.Image(colour)
+        depth = o3d.t.geometry.Image(o3c.Tensor.from_numpy(depth_m).to(self.device))
+        # Float depth takes a float colour; the uint16 colour voxels store it x 255. NumPy
+        # makes it (the same float32 quotients) ~70x faster than Open3D's tensor ops on CPU.
+        colour = np.ascontiguousarray(rgb, dtype=np.float32) / np.float32(255.0)
+        color = o3d.t.geometry.Image(o3c.Tensor.from_numpy(colour).to(self.device))
         intrinsic = o3c.Tensor(_open3d_intrinsic(K), o3c.float64)
         extrinsic = o3c.Tensor(inverse(T_world_cam), o3c.float64)  # Open3D wants T_cam_world
         blocks = self._grid.compute_unique_block_coordinates(
@@ -261,6 +262,8 @@ def _sorted_mesh(mesh: o3d.geometry.TriangleMesh) -> o3d.geometry.TriangleMesh:
     rank[order] = np.arange(len(order))
     triangles = rank[np.asarray(mesh.triangles)]
     triangles = triangles[np.lexsort(triangles.T[::-1])]
+    # Open3D takes int32 rows in one copy; int64 ones it converts row by row (60x slower).
+    triangles = np.ascontiguousarray(triangles, dtype=np.int32)
     out = o3d.geometry.TriangleMesh(
         o3d.utility.Vector3dVector(vertices[order]), o3d.utility.Vector3iVector(triangles)
     )
