@@ -244,13 +244,8 @@ def _local_edges(policy, keyframes, kept, odometry, loops: LoopSettings, workers
             or not _agree(step.T_target_source, guess, 0.1, 5.0)
         ):
             return None
-        info = policy.rgbd.information(kept[a], kept[b], step.T_target_source)
-        if np.linalg.matrix_rank(info) < 6:
-            return None
-        return posegraph.PoseEdge(
-            i=b, j=a, T_i_j=step.T_target_source, information=info / loops.point_sigma_m**2,
-            kind="odometry", robust=True,
-        )  # fmt: skip
+        return _weighted_edge(policy, a, b, kept[a], kept[b], step.T_target_source, loops,
+                              kind="odometry", robust=True)  # fmt: skip
 
     pairs = [(keyframes[n - back], a) for n, a in enumerate(keyframes) for back in (2, 3)
              if n - back >= 0]  # fmt: skip
@@ -276,16 +271,6 @@ def in_order(fn: Callable, items: Iterable, workers: int) -> list:
 FAR = object()  # _near_loop's answer for a candidate beyond ICP's reach from odometry's guess
 
 
-def _verified_loop(
-    policy: OdometryPolicy, a: int, b: int, kept, odometry, loops: LoopSettings, budget: list[int],
-    clouds: Callable[[PreparedFrame, float], object] = prepared_cloud,
-):  # fmt: skip
-    """A loop edge b -> a (``T_b_a``) if registration confirms the two keyframes overlap;
-    ``clouds`` makes a keyframe's ICP cloud (``prepared_cloud`` or a cache of it)."""
-    found = _near_loop(policy, a, b, kept, odometry, loops, clouds)
-    return _far_loop(policy, a, b, kept, odometry, loops, budget) if found is FAR else found
-
-
 def _near_loop(policy: OdometryPolicy, a: int, b: int, kept, odometry, loops: LoopSettings,
                clouds: Callable = prepared_cloud):  # fmt: skip
     """The loop edge b -> a from odometry's guess, None where registration refutes it, ``FAR``
@@ -301,7 +286,7 @@ def _near_loop(policy: OdometryPolicy, a: int, b: int, kept, odometry, loops: Lo
         )
         if fitness < loops.icp_min_fitness:
             return FAR
-        best = _confirmed(policy, prep_a, prep_b, start, fitness, loops)
+        best = _confirmed(policy, prep_a, prep_b, start)
     return None if best is None else _loop_edge(policy, a, b, prep_a, prep_b, guess, best, loops)
 
 
@@ -314,17 +299,18 @@ def _far_loop(policy: OdometryPolicy, a: int, b: int, kept, odometry, loops: Loo
     budget[0] -= 1
     prep_a, prep_b = kept[a], kept[b]
     start, fitness = _global_start(prep_a, prep_b)
-    best = _confirmed(policy, prep_a, prep_b, start, fitness, loops)
+    best = None if fitness < loops.icp_min_fitness else _confirmed(policy, prep_a, prep_b, start)
     if best is None:
         return None
     guess = inverse(odometry[b]) @ odometry[a]
     return _loop_edge(policy, a, b, prep_a, prep_b, guess, best, loops)
 
 
-def _confirmed(policy: OdometryPolicy, prep_a, prep_b, start, fitness: float, loops: LoopSettings):
-    """Image alignment from a geometric ``start`` (of ``fitness``), where the two agree."""
+def _confirmed(policy: OdometryPolicy, prep_a, prep_b, start):
+    """Image alignment from a geometric ``start`` (its fitness already passed), where the
+    two agree."""
     best = _best_registration(policy, prep_a, prep_b, start)
-    if best is None or fitness < loops.icp_min_fitness or not _agree(best.T_target_source, start):
+    if best is None or not _agree(best.T_target_source, start):
         return None
     return best
 
@@ -336,10 +322,17 @@ def _loop_edge(policy: OdometryPolicy, a: int, b: int, prep_a, prep_b, guess, be
     correction = inverse(guess) @ best.T_target_source
     if np.linalg.norm(correction[:3, 3]) > loops.max_correction_m:
         return None
-    info = policy.rgbd.information(prep_a, prep_b, best.T_target_source) / loops.point_sigma_m**2
+    return _weighted_edge(policy, a, b, prep_a, prep_b, best.T_target_source, loops, kind="loop")
+
+
+def _weighted_edge(policy: OdometryPolicy, a: int, b: int, prep_a, prep_b, T_b_a,
+                   loops: LoopSettings, kind: str, robust: bool | None = None):  # fmt: skip
+    """The edge b -> a of the registration ``T_b_a``, weighted by its information matrix
+    (points of ``loops.point_sigma_m``); None where it does not constrain every direction."""
+    info = policy.rgbd.information(prep_a, prep_b, T_b_a) / loops.point_sigma_m**2
     if np.linalg.matrix_rank(info) < 6:
         return None
-    return posegraph.PoseEdge(i=b, j=a, T_i_j=best.T_target_source, information=info, kind="loop")
+    return posegraph.PoseEdge(i=b, j=a, T_i_j=T_b_a, information=info, kind=kind, robust=robust)
 
 
 def _global_start(source: PreparedFrame, target: PreparedFrame, voxel_m: float = 0.05):

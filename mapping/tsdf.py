@@ -121,7 +121,8 @@ class TsdfMap:
         depth = o3d.t.geometry.Image(o3c.Tensor.from_numpy(depth_m).to(self.device))
         # Float depth takes a float colour; the uint16 colour voxels store it x 255. NumPy
         # makes it (the same float32 quotients) ~70x faster than Open3D's tensor ops on CPU.
-        colour = np.ascontiguousarray(rgb, dtype=np.float32) / np.float32(255.0)
+        colour = np.ascontiguousarray(rgb, dtype=np.float32)  # a copy: uint8 in
+        colour /= np.float32(255.0)
         color = o3d.t.geometry.Image(o3c.Tensor.from_numpy(colour).to(self.device))
         intrinsic = o3c.Tensor(_open3d_intrinsic(K), o3c.float64)
         extrinsic = o3c.Tensor(inverse(T_world_cam), o3c.float64)  # Open3D wants T_cam_world

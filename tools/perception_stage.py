@@ -341,8 +341,7 @@ def crops_of(seq: Sequence, table: ProposalTable, cfg: EmbeddingConfig, ids=None
     wanted = np.ones(len(table), bool) if ids is None else np.isin(np.arange(len(table)), ids)
 
     def frames():
-        held = [f for f in range(table.frames) if wanted[table.ids_of(f)].any()]
-        for frame in seq.frames(held):
+        for frame in seq.frames(int(f) for f in np.unique(table.frame[wanted])):
             own = table.ids_of(frame.index)
             own = own[wanted[own]]
             yield frame, own, table.boxes_xyxy_px[own]

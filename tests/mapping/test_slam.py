@@ -148,7 +148,7 @@ def test_in_order_keeps_the_order_asked_whatever_finishes_first():
 
 def test_a_loop_far_beyond_the_guess_is_found_by_global_registration(exact_world):
     from mapping.geometry import inverse
-    from mapping.slam import LoopSettings, _verified_loop
+    from mapping.slam import FAR, LoopSettings, _far_loop, _near_loop
 
     seq = open_sequence(exact_world / "trajectory_1")
     policy = _policy()
@@ -158,11 +158,12 @@ def test_a_loop_far_beyond_the_guess_is_found_by_global_registration(exact_world
     drift = make_T(Rotation.from_rotvec([0, 0.4, 0]).as_matrix(), [0.9, 0.0, -0.5])
     odometry = {a: seq.pose(a) @ drift, b: seq.pose(b)}
     settings = LoopSettings(max_correction_m=2.0)
-    edge = _verified_loop(policy, a, b, kept, odometry, settings, budget=[1])
+    assert _near_loop(policy, a, b, kept, odometry, settings) is FAR
+    edge = _far_loop(policy, a, b, kept, odometry, settings, budget=[1])
     assert edge is not None and edge.kind == "loop"
     d = inverse(inverse(seq.pose(b)) @ seq.pose(a)) @ edge.T_i_j
     assert np.linalg.norm(d[:3, 3]) < 0.03
-    assert _verified_loop(policy, a, b, kept, odometry, settings, budget=[0]) is None
+    assert _far_loop(policy, a, b, kept, odometry, settings, budget=[0]) is None
 
 
 def test_a_policy_serves_two_sequences_in_turn(exact_world):
