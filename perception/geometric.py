@@ -3,8 +3,10 @@
 Floors, walls and table tops are found by RANSAC (``plane_inliers``, in numpy) and taken away
 when they are large in metric extent (an object's face is a plane too, but a small one); what
 remains is cut at depth jumps and split into connected components, whose boxes are the
-proposals. Several jump thresholds and a merge of touching segments give proposals at more
-than one scale, overlapping the way an RPN's do. No weights, class-agnostic, and fast: it
+proposals; a second set is also cut at concave creases, where objects meet each other or their
+support (an object's own convex edges are kept: a box is not split into its faces). Several
+jump thresholds, the creases and a merge of touching segments give proposals at more than one
+scale, overlapping the way an RPN's do. No weights, class-agnostic, and fast: it
 works on a downscaled depth image.
 """
 
@@ -36,7 +38,8 @@ class GeometricProposals:
         ransac_iterations: int = 60,
         ransac_points: int = 4000,
         jump_ratios: tuple[float, ...] = (0.01, 0.03),
-        crease_deg: float | None = 40.0,
+        crease_deg: float | None = 30.0,
+        crease_kind: str = "concave",
         merge_px: int = 0,
         min_segment_px: int = 6,
         nms_iou: float = 0.7,
@@ -53,6 +56,9 @@ class GeometricProposals:
         self.ransac_points = ransac_points
         self.jump_ratios = tuple(jump_ratios)
         self.crease_deg = crease_deg
+        if crease_kind not in ("any", "concave"):
+            raise ValueError(f"crease_kind must be 'any' or 'concave', not {crease_kind!r}")
+        self.crease_kind = crease_kind
         self.merge_px = merge_px
         self.min_segment_px = min_segment_px
         self.nms_iou = nms_iou
@@ -64,7 +70,11 @@ class GeometricProposals:
         valid = (depth > 0) & (depth < self.depth_max_m)
         points = backproject(depth, small.K)
         rest = valid & ~self.structure(points, valid)
-        creases = normal_edges(points, valid, self.crease_deg) if self.crease_deg else None
+        creases = (
+            normal_edges(points, valid, self.crease_deg, self.crease_kind == "concave")
+            if self.crease_deg
+            else None
+        )
         masks = []
         for ratio in self.jump_ratios:
             cuts = [depth_edges(depth, ratio)]
@@ -175,9 +185,17 @@ def far_sides(depth_m: np.ndarray, jump_x: np.ndarray, jump_y: np.ndarray, ratio
     return edges
 
 
-def normal_edges(points: np.ndarray, valid: np.ndarray, angle_deg: float) -> np.ndarray:
+def normal_edges(
+    points: np.ndarray, valid: np.ndarray, angle_deg: float, concave_only: bool = False
+) -> np.ndarray:
     """HxW mask of creases: pixels whose surface normal turns by more than ``angle_deg`` from a
-    4-neighbour's (an object's face standing on a table top, two faces of a box)."""
+    4-neighbour's (an object's face standing on a table top, two faces of a box).
+
+    ``concave_only`` keeps the turns that fold towards the camera, LCCP's convexity criterion
+    (Stein et al., CVPR 2014): objects are mostly convex, so where two touch each other or
+    their support the surface folds inwards, while an object's own edges (a box's faces, a
+    bottle's shoulder) fold outwards and stay whole.
+    """
     step = 2  # a wider baseline than one pixel keeps depth noise out of the normals
     du = np.zeros_like(points)
     dv = np.zeros_like(points)
@@ -191,14 +209,25 @@ def normal_edges(points: np.ndarray, valid: np.ndarray, angle_deg: float) -> np.
     normals /= np.where(length > 0, length, 1.0)[..., None]
     cos_limit = np.cos(np.radians(angle_deg))
     depth = points[..., 2]
-    # A crease is cut on its far side too, as a depth jump is: a 1 here marks "turned".
     turn_x = ok[:, 1:] & ok[:, :-1]
     turn_x &= np.einsum("hwc,hwc->hw", normals[:, 1:], normals[:, :-1]) < cos_limit
     turn_y = ok[1:] & ok[:-1]
     turn_y &= np.einsum("hwc,hwc->hw", normals[1:], normals[:-1]) < cos_limit
+    if concave_only:
+        # Normals made to face the camera; then (n_a - n_b) . (p_a - p_b) < 0 is a fold inwards.
+        normals *= np.where(np.einsum("hwc,hwc->hw", normals, points) > 0, -1.0, 1.0)[..., None]
+        turn_x &= _folds_in(normals[:, 1:], normals[:, :-1], points[:, 1:], points[:, :-1])
+        turn_y &= _folds_in(normals[1:], normals[:-1], points[1:], points[:-1])
+    # A crease is cut on its far side too, as a depth jump is: a 1 here marks "turned".
     jump_x = np.where(turn_x, np.sign(np.diff(depth, axis=1)) * 1e9, 0.0)
     jump_y = np.where(turn_y, np.sign(np.diff(depth, axis=0)) * 1e9, 0.0)
     return far_sides(depth, jump_x, jump_y, 0.0)
+
+
+def _folds_in(n_a: np.ndarray, n_b: np.ndarray, p_a: np.ndarray, p_b: np.ndarray) -> np.ndarray:
+    """Whether the surface folds towards the camera between neighbours a and b (camera-facing
+    normals ``n``, points ``p``, both HxWx3)."""
+    return np.einsum("hwc,hwc->hw", n_a - n_b, p_a - p_b) < 0
 
 
 def segment_boxes(

@@ -296,7 +296,16 @@ class GeometricConfig(Section):
         description="Depth jumps (share of depth) that cut segments; one scale each.",
     )
     crease_deg: float | None = Field(
-        40.0, gt=0, le=180, description="Normal turn (deg) that also cuts; null = depth only."
+        30.0,
+        gt=0,
+        le=180,
+        description="Normal turn (deg) between neighbouring pixels that also cuts (normals span"
+        " 4 px: a clean 90 deg fold turns ~28 deg a pixel); null = depth only.",
+    )
+    crease_kind: Literal["any", "concave"] = Field(
+        "concave",
+        description="Creases that cut: concave only (where objects meet each other or their"
+        " support; an object's own convex edges kept), or any turn.",
     )
     merge_px: int = Field(0, ge=0, description="Also propose touching segments merged (px).")
     min_segment_px: int = Field(6, ge=1, description="Least pixels of a segment (working res).")

@@ -1,9 +1,10 @@
 import numpy as np
+import pytest
 
 from mapping.camera import downscaled_depth
 from mapping.frame import BoxAnnotation
 from mapping.geometry import backproject
-from perception.geometric import GeometricProposals, depth_edges, segment_boxes
+from perception.geometric import GeometricProposals, depth_edges, normal_edges, segment_boxes
 from perception.proposals import GtProposals, finished, large_enough, nms_keep
 from tests.perception.scene import pose, render
 
@@ -40,10 +41,11 @@ def test_gt_proposals_are_the_boxes_over_the_size_filter():
     assert set(map(tuple, out.boxes_xyxy_px.tolist())) == {b.box_xyxy_px for b in frame.boxes[:3]}
 
 
-def test_geometric_proposals_find_every_object_of_a_rendered_scene():
+@pytest.mark.parametrize("kind", ["any", "concave"])
+def test_geometric_proposals_find_every_object_of_a_rendered_scene(kind):
     for T in (pose(0.0, 0.0, 0.0), pose(0.5, 0.6, -20.0), pose(0.2, -0.5, 15.0)):
         frame, _ = render(T)
-        out = GeometricProposals(width=160).propose(frame)
+        out = GeometricProposals(width=160, crease_kind=kind).propose(frame)
         assert 0 < len(out) <= 100
         from mapping.geometry import box_iou
 
@@ -62,6 +64,32 @@ def test_depth_edges_mark_only_the_far_side():
     depth[:, 3:] = 2.0
     edges = depth_edges(depth, 0.05)
     assert edges[:, 3].all() and not edges[:, 2].any()
+
+
+def _wedge(apex_nearer: bool) -> np.ndarray:
+    """40x60 camera-frame points (m) of two planes meeting at 90 degrees along x = 0, 2 m
+    away: their fold nearer the camera than their sides (a box's edge) or farther (a room's
+    corner, an object standing against another)."""
+    x, y = np.meshgrid(np.linspace(-0.5, 0.5, 60), np.linspace(-0.3, 0.3, 40))
+    z = 2.0 + np.abs(x) if apex_nearer else 2.0 - np.abs(x)
+    return np.stack([x, y, z], axis=2)
+
+
+def test_creases_of_any_kind_cut_both_folds_concave_ones_only_the_inward_fold():
+    valid = np.ones((40, 60), bool)
+    for apex_nearer in (True, False):
+        points = _wedge(apex_nearer)
+        # Normals span 4 px (noise), so the fold's 90 degrees turn by ~28 between neighbours.
+        every = normal_edges(points, valid, 20.0)
+        inward = normal_edges(points, valid, 20.0, concave_only=True)
+        # The fold lies between columns 29 and 30; away from it the planes are flat.
+        assert every[2:-2, 27:33].any(axis=1).all()
+        assert not every[:, :27].any() and not every[:, 33:].any()
+        if apex_nearer:
+            assert not inward.any()
+        else:
+            assert inward[2:-2, 27:33].any(axis=1).all()
+            assert not inward[:, :27].any() and not inward[:, 33:].any()
 
 
 def test_structure_is_the_floor_and_wall():
