@@ -12,6 +12,8 @@ works on a downscaled depth image.
 
 from __future__ import annotations
 
+from typing import Literal
+
 import cv2
 import numpy as np
 
@@ -39,7 +41,7 @@ class GeometricProposals:
         ransac_points: int = 4000,
         jump_ratios: tuple[float, ...] = (0.01, 0.03),
         crease_deg: float | None = 30.0,
-        crease_kind: str = "concave",
+        crease_kind: Literal["any", "concave"] = "concave",
         merge_px: int = 0,
         min_segment_px: int = 6,
         nms_iou: float = 0.7,
@@ -71,7 +73,7 @@ class GeometricProposals:
         points = backproject(depth, small.K)
         rest = valid & ~self.structure(points, valid)
         creases = (
-            normal_edges(points, valid, self.crease_deg, self.crease_kind == "concave")
+            normal_edges(points, valid, self.crease_deg, concave_only=self.crease_kind == "concave")
             if self.crease_deg
             else None
         )
@@ -191,10 +193,11 @@ def normal_edges(
     """HxW mask of creases: pixels whose surface normal turns by more than ``angle_deg`` from a
     4-neighbour's (an object's face standing on a table top, two faces of a box).
 
-    ``concave_only`` keeps the turns that fold towards the camera, LCCP's convexity criterion
-    (Stein et al., CVPR 2014): objects are mostly convex, so where two touch each other or
-    their support the surface folds inwards, while an object's own edges (a box's faces, a
-    bottle's shoulder) fold outwards and stay whole.
+    ``concave_only`` keeps the inward folds (the crease farther from the camera than both
+    sides: a valley as seen from it), LCCP's convexity criterion (Stein et al., CVPR 2014):
+    objects are mostly convex, so where two touch each other or their support the surface
+    folds inwards, while an object's own edges (a box's faces, a bottle's shoulder) fold
+    outwards and stay whole.
     """
     step = 2  # a wider baseline than one pixel keeps depth noise out of the normals
     du = np.zeros_like(points)
@@ -225,8 +228,8 @@ def normal_edges(
 
 
 def _folds_in(n_a: np.ndarray, n_b: np.ndarray, p_a: np.ndarray, p_b: np.ndarray) -> np.ndarray:
-    """Whether the surface folds towards the camera between neighbours a and b (camera-facing
-    normals ``n``, points ``p``, both HxWx3)."""
+    """Whether the surface folds inwards (a valley as seen from the camera) between neighbours
+    a and b: camera-facing normals ``n`` and points ``p``, both HxWx3."""
     return np.einsum("hwc,hwc->hw", n_a - n_b, p_a - p_b) < 0
 
 

@@ -299,13 +299,15 @@ class GeometricConfig(Section):
         30.0,
         gt=0,
         le=180,
-        description="Normal turn (deg) between neighbouring pixels that also cuts (normals span"
-        " 4 px: a clean 90 deg fold turns ~28 deg a pixel); null = depth only.",
+        description="Normal turn (deg) between neighbouring pixels that also cuts; normals span"
+        " 4 px, so a head-on 90 deg fold turns ~28 deg a pixel and oblique views more (30:"
+        " tuned on synthetic worlds); null = depth only.",
     )
     crease_kind: Literal["any", "concave"] = Field(
         "concave",
         description="Creases that cut: concave only (where objects meet each other or their"
-        " support; an object's own convex edges kept), or any turn.",
+        " support; an object's own convex edges kept), or any turn (with crease_deg 40: the"
+        " cut before 2026-12-18's eleventh benchmark run).",
     )
     merge_px: int = Field(0, ge=0, description="Also propose touching segments merged (px).")
     min_segment_px: int = Field(6, ge=1, description="Least pixels of a segment (working res).")

@@ -1,9 +1,11 @@
+import cv2
 import numpy as np
 import pytest
 
 from mapping.camera import downscaled_depth
 from mapping.frame import BoxAnnotation
 from mapping.geometry import backproject
+from perception import geometric
 from perception.geometric import GeometricProposals, depth_edges, normal_edges, segment_boxes
 from perception.proposals import GtProposals, finished, large_enough, nms_keep
 from tests.perception.scene import pose, render
@@ -66,23 +68,28 @@ def test_depth_edges_mark_only_the_far_side():
     assert edges[:, 3].all() and not edges[:, 2].any()
 
 
-def _wedge(apex_nearer: bool) -> np.ndarray:
-    """40x60 camera-frame points (m) of two planes meeting at 90 degrees along x = 0, 2 m
-    away: their fold nearer the camera than their sides (a box's edge) or farther (a room's
-    corner, an object standing against another)."""
+def _wedge(apex_nearer: bool, fold_along: str = "y") -> np.ndarray:
+    """40x60 camera-frame points (m) of two planes meeting at 90 degrees along the line x = 0
+    (a vertical fold) or y = 0 (a horizontal one, the grid transposed), 2 m away: their fold
+    nearer the camera than their sides (a box's edge) or farther (a room's corner, an object
+    standing against another)."""
     x, y = np.meshgrid(np.linspace(-0.5, 0.5, 60), np.linspace(-0.3, 0.3, 40))
     z = 2.0 + np.abs(x) if apex_nearer else 2.0 - np.abs(x)
-    return np.stack([x, y, z], axis=2)
+    points = np.stack([x, y, z], axis=2)
+    return points if fold_along == "y" else points.transpose(1, 0, 2)[..., [1, 0, 2]]
 
 
-def test_creases_of_any_kind_cut_both_folds_concave_ones_only_the_inward_fold():
-    valid = np.ones((40, 60), bool)
+@pytest.mark.parametrize("fold_along", ["y", "x"])
+def test_creases_of_any_kind_cut_both_folds_concave_ones_only_the_inward_fold(fold_along):
     for apex_nearer in (True, False):
-        points = _wedge(apex_nearer)
+        points = _wedge(apex_nearer, fold_along)
+        valid = np.ones(points.shape[:2], bool)
         # Normals span 4 px (noise), so the fold's 90 degrees turn by ~28 between neighbours.
         every = normal_edges(points, valid, 20.0)
         inward = normal_edges(points, valid, 20.0, concave_only=True)
-        # The fold lies between columns 29 and 30; away from it the planes are flat.
+        if fold_along == "x":  # back to the fold between columns 29 and 30
+            every, inward = every.T, inward.T
+        # Away from the fold the planes are flat.
         assert every[2:-2, 27:33].any(axis=1).all()
         assert not every[:, :27].any() and not every[:, 33:].any()
         if apex_nearer:
@@ -90,6 +97,38 @@ def test_creases_of_any_kind_cut_both_folds_concave_ones_only_the_inward_fold():
         else:
             assert inward[2:-2, 27:33].any(axis=1).all()
             assert not inward[:, :27].any() and not inward[:, 33:].any()
+
+
+def test_concave_creases_keep_the_boxes_faces_whole_and_their_contacts():
+    # A rendered scene's boxes: the any-kind cut marks their own edges inside them, the
+    # concave one next to nothing there, and it keeps most creases elsewhere (the boxes on the
+    # floor, the floor against the wall).
+    for T in (pose(0.0, 0.0, 0.0), pose(0.5, 0.6, -20.0), pose(0.3, 0.2, 30.0)):
+        frame, instance = render(T)
+        depth, small = downscaled_depth(frame.depth_m, frame.intrinsics, 160)
+        points, valid = backproject(depth, small.K), depth > 0
+        inside = cv2.erode((instance[1::2, 1::2] > 0).astype(np.uint8), np.ones((5, 5))) > 0
+        every = normal_edges(points, valid, 30.0)
+        inward = normal_edges(points, valid, 30.0, concave_only=True)
+        assert (every & inside).sum() > 20
+        assert (inward & inside).sum() <= 0.05 * (every & inside).sum()
+        assert (inward & ~inside).sum() >= 0.5 * (every & ~inside).sum()
+
+
+@pytest.mark.parametrize("kind", ["any", "concave"])
+def test_the_crease_kind_reaches_the_cut(kind, monkeypatch):
+    calls = []
+    real = geometric.normal_edges
+
+    def spy(*args, **kwargs):
+        calls.append(kwargs["concave_only"])
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(geometric, "normal_edges", spy)
+    GeometricProposals(width=160, crease_kind=kind).propose(render(pose(0.0, 0.0, 0.0))[0])
+    assert calls == [kind == "concave"]
+    with pytest.raises(ValueError, match="crease_kind"):
+        GeometricProposals(crease_kind="convex")
 
 
 def test_structure_is_the_floor_and_wall():
