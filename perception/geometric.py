@@ -12,7 +12,7 @@ works on a downscaled depth image.
 
 from __future__ import annotations
 
-from typing import Literal
+from typing import Literal, get_args
 
 import cv2
 import numpy as np
@@ -21,6 +21,8 @@ from mapping.camera import downscaled_depth
 from mapping.frame import Frame
 from mapping.geometry import backproject, min_box_size_px
 from perception.proposals import Proposals, finished
+
+CreaseKind = Literal["any", "concave"]  # what a crease cut takes: any turn, or concave ones only
 
 
 class GeometricProposals:
@@ -41,7 +43,7 @@ class GeometricProposals:
         ransac_points: int = 4000,
         jump_ratios: tuple[float, ...] = (0.01, 0.03),
         crease_deg: float | None = 30.0,
-        crease_kind: Literal["any", "concave"] = "concave",
+        crease_kind: CreaseKind = "concave",
         merge_px: int = 0,
         min_segment_px: int = 6,
         nms_iou: float = 0.7,
@@ -58,8 +60,10 @@ class GeometricProposals:
         self.ransac_points = ransac_points
         self.jump_ratios = tuple(jump_ratios)
         self.crease_deg = crease_deg
-        if crease_kind not in ("any", "concave"):
-            raise ValueError(f"crease_kind must be 'any' or 'concave', not {crease_kind!r}")
+        if crease_kind not in get_args(CreaseKind):
+            raise ValueError(
+                f"crease_kind must be one of {get_args(CreaseKind)}, not {crease_kind!r}"
+            )
         self.crease_kind = crease_kind
         self.merge_px = merge_px
         self.min_segment_px = min_segment_px

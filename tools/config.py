@@ -14,6 +14,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_valida
 
 from mapping.camera import MODELS
 from mapping.errors import InputError
+from perception.geometric import CreaseKind
 
 
 class Section(BaseModel):
@@ -303,7 +304,7 @@ class GeometricConfig(Section):
         " 4 px, so a head-on 90 deg fold turns ~28 deg a pixel and oblique views more (30:"
         " tuned on synthetic worlds); null = depth only.",
     )
-    crease_kind: Literal["any", "concave"] = Field(
+    crease_kind: CreaseKind = Field(
         "concave",
         description="Creases that cut: concave only (where objects meet each other or their"
         " support; an object's own convex edges kept), or any turn (with crease_deg 40: the"
