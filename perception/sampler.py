@@ -1,6 +1,11 @@
 """Triplets for the embedding: anchor, its associated box in another frame, and a box of the
 anchor's own frame that does not overlap it (a different object, whatever it is).
 
+``with_every_negative`` keeps a step's crops and gives each (anchor, positive) every crop of
+the step that is such a box of its anchor's frame, not the one drawn: the step's crops cost
+the forward and backward passes, and most of a step's object crops are, for the anchors of
+their frame, negatives never drawn.
+
 A step samples a location (a frame) and the frames near it in pose (its co-visible partners),
 as the paper's batches do, and draws triplets among the pairs inside that set of frames, adding
 locations until the step has at least ``min_crops`` distinct proposals.
@@ -111,6 +116,20 @@ class TripletSampler:
             np.array(negatives, np.int64),
             np.array(sorted(frames), np.int64),
         )
+
+    def with_every_negative(self, triplets: Triplets) -> Triplets:
+        """``triplets``' (anchor, positive) pairs, each once, with every crop of the step that
+        is a negative of the anchor (``negatives_of``): the same crops (``ids``), more triplets."""
+        if not len(triplets):
+            return triplets
+        crops = triplets.ids
+        rows = [
+            (a, p, n)
+            for a, p in sorted(set(zip(triplets.anchor.tolist(), triplets.positive.tolist())))
+            for n in np.intersect1d(self.negatives_of(a), crops).tolist()
+        ]
+        anchor, positive, negative = (np.array(c, np.int64) for c in zip(*rows))
+        return Triplets(anchor, positive, negative, triplets.frames)
 
     def _has_negatives(self, frame: int) -> bool:
         return bool(self._apart_matrix(frame).any())

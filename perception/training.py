@@ -2,11 +2,14 @@
 
 The loss is pytorch-metric-learning's ``TripletMarginLoss`` (margin 1.0), handed the sampled
 triplets as an explicit ``indices_tuple``: its label-based miners would take two views of one
-object that association did not link for different objects. ``negatives="miner"`` is the
-option measured against that: labels from association's connected components within the step,
-and PML's ``TripletMarginMiner`` choosing the triplets. Adam at lr 1e-4, decayed by 0.94 every
-``decay_every`` steps. ``state``/``load_state`` checkpoint everything a resumed run needs to go
-on exactly as if it had never stopped (weights, optimiser, schedule, random generators).
+object that association did not link for different objects. ``negatives="in_step"`` pairs
+each (anchor, positive) with every crop of the step in the anchor's frame that does not overlap
+the anchor (the sampler's ``with_every_negative``), where the paper's draws one.
+``negatives="miner"`` is the option measured against both: labels from association's connected
+components within the step, and PML's ``TripletMarginMiner`` choosing the triplets. Adam at lr
+1e-4, decayed by 0.94 every ``decay_every`` steps. ``state``/``load_state`` checkpoint
+everything a resumed run needs to go on exactly as if it had never stopped (weights, optimiser,
+schedule, random generators).
 """
 
 from __future__ import annotations
@@ -33,7 +36,7 @@ class TrainingSettings:
     decay: float = 0.94
     decay_every: int = 1000
     margin: float = 1.0
-    negatives: str = "same_frame"  # or "miner"
+    negatives: str = "same_frame"  # or "in_step", "miner"
     seed: int = 0
 
 
@@ -73,6 +76,8 @@ class Trainer:
         """One optimisation step; returns its loss."""
         self.model.train()
         triplets = self.sampler.sample(self.rng)
+        if self.settings.negatives == "in_step":
+            triplets = self.sampler.with_every_negative(triplets)
         ids = triplets.ids
         batch = self.inputs(ids, self.rng)
         embeddings = self.model(on_device(batch, self.device))

@@ -408,9 +408,11 @@ class EmbeddingConfig(Section):
     lr_decay: float = Field(0.94, gt=0, le=1, description="Learning-rate decay factor...")
     lr_decay_every: int = Field(1000, ge=1, description="...applied every this many steps.")
     margin: float = Field(1.0, gt=0, description="Triplet margin.")
-    negatives: Literal["same_frame", "miner"] = Field(
+    negatives: Literal["same_frame", "in_step", "miner"] = Field(
         "same_frame",
-        description="same_frame: the paper's; miner: PML semihard miner on association labels.",
+        description="same_frame: the paper's (one box of the anchor's frame apart from it);"
+        " in_step: every such box among the step's crops; miner: PML semihard miner on"
+        " association labels.",
     )
     objects_only: bool = Field(
         True,

@@ -31,16 +31,24 @@ def random_pairs(rng, table: ProposalTable, frame_pairs: np.ndarray, count: int)
     return Pairs(a, b, fa, fb, np.ones(len(rows), np.float32))
 
 
-@settings(max_examples=25, deadline=None)
-@given(seed=st.integers(0, 10_000), per_frame=st.integers(2, 12))
-def test_negatives_never_overlap_their_anchor(seed, per_frame):
-    rng = np.random.default_rng(seed)
+def random_sampler(rng, per_frame: int):
+    """(table, pairs, sampler) of ten frames, each paired with the next two; the sampler None
+    where no box of a paired frame is apart from another."""
     table = random_table(rng, 10, per_frame)
     frame_pairs = np.array([(k, l) for k in range(10) for l in range(k + 1, min(10, k + 3))])
     pairs = random_pairs(rng, table, frame_pairs, 40)
     try:
-        sampler = TripletSampler(table, pairs, frame_pairs, frames_per_step=4, min_crops=8)
+        return table, pairs, TripletSampler(table, pairs, frame_pairs, 4, min_crops=8)
     except ValueError:
+        return table, pairs, None
+
+
+@settings(max_examples=25, deadline=None)
+@given(seed=st.integers(0, 10_000), per_frame=st.integers(2, 12))
+def test_negatives_never_overlap_their_anchor_and_in_step_misses_none(seed, per_frame):
+    rng = np.random.default_rng(seed)
+    table, pairs, sampler = random_sampler(rng, per_frame)
+    if sampler is None:
         return  # no box of any paired frame is apart from another: nothing to sample
     for _ in range(5):
         t = sampler.sample(rng)
@@ -54,6 +62,29 @@ def test_negatives_never_overlap_their_anchor(seed, per_frame):
         linked = set(zip(pairs.a, pairs.b)) | set(zip(pairs.b, pairs.a))
         assert all((x, y) in linked for x, y in zip(t.anchor, t.positive))
         assert set(table.frame[t.positive]) <= set(t.frames)
+        check_every_negative(table, sampler, t)
+
+
+def check_every_negative(table: ProposalTable, sampler: TripletSampler, drawn) -> None:
+    """``with_every_negative`` keeps the step's crops and pairs, and gives each pair every crop
+    of its anchor's frame apart from the anchor, once."""
+    every = sampler.with_every_negative(drawn)
+    np.testing.assert_array_equal(every.ids, drawn.ids)
+    np.testing.assert_array_equal(every.frames, drawn.frames)
+    assert set(zip(every.anchor, every.positive)) == set(zip(drawn.anchor, drawn.positive))
+    assert set(zip(drawn.anchor, drawn.positive, drawn.negative)) <= set(
+        zip(every.anchor, every.positive, every.negative)
+    )
+    boxes = table.boxes_xyxy_px
+    expected = set()
+    for a, p in set(zip(drawn.anchor, drawn.positive)):
+        for c in drawn.ids:
+            w = min(boxes[a, 2], boxes[c, 2]) - max(boxes[a, 0], boxes[c, 0])
+            h = min(boxes[a, 3], boxes[c, 3]) - max(boxes[a, 1], boxes[c, 1])
+            if table.frame[c] == table.frame[a] and (w <= 0 or h <= 0):
+                expected.add((a, p, c))
+    found = list(zip(every.anchor, every.positive, every.negative))
+    assert len(found) == len(set(found)) and set(found) == expected
 
 
 def test_a_step_gathers_at_least_min_crops():

@@ -1,4 +1,5 @@
 import numpy as np
+import pytest
 import torch
 
 from perception.association import Pairs
@@ -36,12 +37,14 @@ def _toy_problem(objects: int = 6, frames: int = 8, size: int = 16):
     return table, pairs, frame_pairs, bank
 
 
-def _trainer(steps=40, seed=0):
+def _trainer(steps=40, seed=0, negatives="same_frame"):
     table, pairs, frame_pairs, bank = _toy_problem()
     sampler = TripletSampler(table, pairs, frame_pairs, frames_per_step=3, min_crops=12)
     torch.manual_seed(seed)
     model = CnnEmbedder(dim=16, width=8)
-    settings = TrainingSettings(steps=steps, lr=3e-3, decay_every=10, seed=seed)
+    settings = TrainingSettings(
+        steps=steps, lr=3e-3, decay_every=10, negatives=negatives, seed=seed
+    )
     inputs = lambda ids, rng: BoxBatch(crops=bank.batch(ids, rng))  # noqa: E731
     return Trainer(model, sampler, inputs, settings, torch.device("cpu")), inputs, table
 
@@ -56,8 +59,9 @@ def _held_out_loss(trainer: Trainer, inputs, table) -> float:
     )
 
 
-def test_training_lowers_the_loss_and_separates_objects():
-    trainer, inputs, table = _trainer()
+@pytest.mark.parametrize("negatives", ["same_frame", "in_step"])
+def test_training_lowers_the_loss_and_separates_objects(negatives):
+    trainer, inputs, table = _trainer(negatives=negatives)
     before = _held_out_loss(trainer, inputs, table)
     losses = [trainer.step() for _ in range(40)]
     assert np.mean(losses[-10:]) < np.mean(losses[:10])
@@ -88,6 +92,22 @@ def test_resuming_from_a_checkpoint_reaches_the_same_state(tmp_path):
     assert resumed.losses == straight.losses
     for a, b in zip(resumed.model.state_dict().values(), straight.model.state_dict().values()):
         torch.testing.assert_close(a, b, rtol=0, atol=0)
+
+
+def test_in_step_negatives_train_on_every_negative_of_the_step(monkeypatch):
+    trainer, _, _ = _trainer(negatives="in_step")
+    seen = []
+    loss = trainer.loss
+    monkeypatch.setattr(
+        trainer,
+        "loss",
+        lambda e, indices_tuple: seen.append(indices_tuple) or loss(e, indices_tuple=indices_tuple),
+    )
+    trainer.step()
+    anchor, positive, negative = (x.numpy() for x in seen[0])
+    # Six objects a frame, each apart from the others: every other object of the anchor's
+    # frame among the step's crops is its negative, so an anchor has more than one.
+    assert len(anchor) > len(set(zip(anchor, positive)))
 
 
 def test_the_miner_option_trains_on_association_labels():

@@ -225,3 +225,11 @@ def test_with_overrides_revalidates():
 def test_sections_are_frozen():
     with pytest.raises(ValueError):
         SsodConfig().synth.seed = 4  # type: ignore[misc]
+
+
+@pytest.mark.parametrize("negatives", ["same_frame", "in_step", "miner"])
+def test_the_configured_negatives_reach_the_trainer(negatives):
+    from tools.perception_stage import training_settings
+
+    config = with_overrides(load_config(None), "perception.embedding", negatives=negatives)
+    assert training_settings(config.perception.embedding).negatives == negatives
