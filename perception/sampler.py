@@ -2,7 +2,7 @@
 anchor's own frame that does not overlap it (a different object, whatever it is).
 
 ``with_every_negative`` keeps a step's crops and gives each (anchor, positive) every crop of
-the step that is such a box of its anchor's frame, not the one drawn: the step's crops cost
+the step that is such a box of its anchor's frame, not only the one drawn: the step's crops cost
 the forward and backward passes, and most of a step's object crops are, for the anchors of
 their frame, negatives never drawn.
 
@@ -15,12 +15,16 @@ from __future__ import annotations
 
 from collections import defaultdict
 from dataclasses import dataclass
+from typing import Literal
 
 import numpy as np
 
 from mapping.geometry import box_iou
 from perception.association import Pairs
 from perception.table import ProposalTable
+
+# How a step's negatives are chosen (perception.training, the config's embedding.negatives).
+Negatives = Literal["same_frame", "in_step", "miner"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -120,16 +124,13 @@ class TripletSampler:
     def with_every_negative(self, triplets: Triplets) -> Triplets:
         """``triplets``' (anchor, positive) pairs, each once, with every crop of the step that
         is a negative of the anchor (``negatives_of``): the same crops (``ids``), more triplets."""
-        if not len(triplets):
-            return triplets
         crops = triplets.ids
-        rows = [
-            (a, p, n)
-            for a, p in sorted(set(zip(triplets.anchor.tolist(), triplets.positive.tolist())))
-            for n in np.intersect1d(self.negatives_of(a), crops).tolist()
-        ]
-        anchor, positive, negative = (np.array(c, np.int64) for c in zip(*rows))
-        return Triplets(anchor, positive, negative, triplets.frames)
+        pairs = sorted(set(zip(triplets.anchor.tolist(), triplets.positive.tolist())))
+        rows = np.array(
+            [(a, p, n) for a, p in pairs for n in np.intersect1d(self.negatives_of(a), crops)],
+            np.int64,
+        ).reshape(-1, 3)
+        return Triplets(*(np.ascontiguousarray(c) for c in rows.T), triplets.frames)
 
     def _has_negatives(self, frame: int) -> bool:
         return bool(self._apart_matrix(frame).any())

@@ -4,8 +4,8 @@ The loss is pytorch-metric-learning's ``TripletMarginLoss`` (margin 1.0), handed
 triplets as an explicit ``indices_tuple``: its label-based miners would take two views of one
 object that association did not link for different objects. ``negatives="in_step"`` pairs
 each (anchor, positive) with every crop of the step in the anchor's frame that does not overlap
-the anchor (the sampler's ``with_every_negative``), where the paper's draws one.
-``negatives="miner"`` is the option measured against both: labels from association's connected
+the anchor (the sampler's ``with_every_negative``), where the paper's draw gives one.
+``negatives="miner"`` is an option to measure against them: labels from association's connected
 components within the step, and PML's ``TripletMarginMiner`` choosing the triplets. Adam at lr
 1e-4, decayed by 0.94 every ``decay_every`` steps. ``state``/``load_state`` checkpoint
 everything a resumed run needs to go on exactly as if it had never stopped (weights, optimiser,
@@ -16,13 +16,14 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import get_args
 
 import numpy as np
 import torch
 from pytorch_metric_learning import losses, miners
 
 from perception.embedder import BoxBatch, Embedder
-from perception.sampler import Triplets, TripletSampler
+from perception.sampler import Negatives, Triplets, TripletSampler
 
 Inputs = Callable[[np.ndarray, np.random.Generator | None], BoxBatch]
 
@@ -36,8 +37,13 @@ class TrainingSettings:
     decay: float = 0.94
     decay_every: int = 1000
     margin: float = 1.0
-    negatives: str = "same_frame"  # or "in_step", "miner"
+    negatives: Negatives = "same_frame"
     seed: int = 0
+
+    def __post_init__(self) -> None:
+        kinds = get_args(Negatives)
+        if self.negatives not in kinds:
+            raise ValueError(f"negatives must be one of {kinds}, got {self.negatives!r}")
 
 
 class Trainer:

@@ -15,6 +15,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_valida
 from mapping.camera import MODELS
 from mapping.errors import InputError
 from perception.geometric import CreaseKind
+from perception.sampler import Negatives
 
 
 class Section(BaseModel):
@@ -408,7 +409,7 @@ class EmbeddingConfig(Section):
     lr_decay: float = Field(0.94, gt=0, le=1, description="Learning-rate decay factor...")
     lr_decay_every: int = Field(1000, ge=1, description="...applied every this many steps.")
     margin: float = Field(1.0, gt=0, description="Triplet margin.")
-    negatives: Literal["same_frame", "in_step", "miner"] = Field(
+    negatives: Negatives = Field(
         "same_frame",
         description="same_frame: the paper's (one box of the anchor's frame apart from it);"
         " in_step: every such box among the step's crops; miner: PML semihard miner on"
@@ -558,11 +559,12 @@ class FewshotConfig(Section):
         description="SSOD-Cluster: a proposal outside the named clusters is background when it"
         " overlaps no named proposal of its frame above this IoU.",
     )
-    cluster_detector: Literal["head", "frcnn"] = Field(
+    cluster_detector: Literal["head", "prototypes", "frcnn"] = Field(
         "head",
         description="SSOD-Cluster's detector: head (a classifier over the proposals' embeddings,"
-        " background a class) or frcnn (Faster R-CNN's RPN and box head fine-tuned on the named"
-        " clusters' boxes, as the paper; needs frcnn_weights).",
+        " background a class), prototypes (the nearest named cluster's mean embedding, score 2 -"
+        " distance, no background class) or frcnn (Faster R-CNN's RPN and box head fine-tuned on"
+        " the named clusters' boxes, as the paper; needs frcnn_weights).",
     )
     supervised_frcnn: bool = Field(
         False,

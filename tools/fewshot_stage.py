@@ -15,7 +15,8 @@ Methods: ``ssod_dist`` (k labelled boxes per instance, nearest labelled embeddin
 ``baseline.supervised`` (the same network trained on the k boxes with labels), with
 ``fewshot.supervised_frcnn`` ``baseline.supervised_frcnn`` (Faster R-CNN fine-tuned on the k
 boxes), and ``ssod_cluster`` (named clusters of the training run: a classifier head over
-embeddings, or with ``fewshot.cluster_detector: frcnn`` Faster R-CNN fine-tuned on their boxes).
+embeddings, with ``fewshot.cluster_detector: prototypes`` the nearest named cluster's mean
+embedding, or with ``frcnn`` Faster R-CNN fine-tuned on their boxes).
 mAP is AP at IoU 0.5 per instance (pycocotools), averaged over instances, then over the draws.
 Beside each method's mAP over every evaluated instance, ``ssod_cluster`` and ``ssod_dist`` give
 it over the discoverable ones (``map50_discoverable``; ``ssod_cluster.discoverable`` counts
@@ -207,7 +208,11 @@ def fewshot(
             )  # fmt: skip
             found = scan_detections(classifier, test_seq, device)
         else:
-            classifier = cluster_head(train_run, train_table, cluster["target"], cfg)
+            classifier = (
+                cluster_prototypes(train_run, train_table, cluster["target"])
+                if cfg.cluster_detector == "prototypes"
+                else cluster_head(train_run, train_table, cluster["target"], cfg)
+            )
             found = classifier.classify(vectors["trained"][0])
         cluster["ap"] = scored("ssod_cluster", found)
         save_detector(out / "detector_cluster.pt", model, saved, config, classifier,
@@ -354,6 +359,17 @@ def cluster_head(run: Path, table: ProposalTable, target: np.ndarray, cfg) -> Li
     vectors = read_embeddings(run / EMBEDDINGS, len(table))
     rows = np.flatnonzero(target >= 0)
     return fit_head(vectors[rows], target[rows], cfg.seed, cfg.head_c)
+
+
+def cluster_prototypes(run: Path, table: ProposalTable, target: np.ndarray) -> NearestExamples:
+    """SSOD-Cluster by nearest class mean: each named class's members' mean embedding, made
+    unit length, as its one example. No background class: on the tuning worlds the
+    background's examples took true objects' detections (README, SSOD-Cluster)."""
+    vectors = read_embeddings(run / EMBEDDINGS, len(table))
+    classes = np.unique(target[target > 0])
+    means = np.stack([vectors[target == c].mean(axis=0) for c in classes])
+    means /= np.linalg.norm(means, axis=1, keepdims=True)
+    return NearestExamples(means.astype(np.float32), classes.astype(np.int64))
 
 
 def named_from_file(path: Path, seq: Sequence) -> tuple[dict[int, int], int, dict]:

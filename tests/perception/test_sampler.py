@@ -31,23 +31,23 @@ def random_pairs(rng, table: ProposalTable, frame_pairs: np.ndarray, count: int)
     return Pairs(a, b, fa, fb, np.ones(len(rows), np.float32))
 
 
-def random_sampler(rng, per_frame: int):
+def random_sampler(rng, per_frame: int, max_triplets: int = 64):
     """(table, pairs, sampler) of ten frames, each paired with the next two; the sampler None
     where no box of a paired frame is apart from another."""
     table = random_table(rng, 10, per_frame)
     frame_pairs = np.array([(k, l) for k in range(10) for l in range(k + 1, min(10, k + 3))])
     pairs = random_pairs(rng, table, frame_pairs, 40)
     try:
-        return table, pairs, TripletSampler(table, pairs, frame_pairs, 4, min_crops=8)
+        return table, pairs, TripletSampler(table, pairs, frame_pairs, 4, 8, max_triplets)
     except ValueError:
         return table, pairs, None
 
 
 @settings(max_examples=25, deadline=None)
-@given(seed=st.integers(0, 10_000), per_frame=st.integers(2, 12))
-def test_negatives_never_overlap_their_anchor_and_in_step_misses_none(seed, per_frame):
+@given(seed=st.integers(0, 10_000), per_frame=st.integers(2, 12), most=st.sampled_from([5, 64]))
+def test_negatives_never_overlap_their_anchor_and_in_step_misses_none(seed, per_frame, most):
     rng = np.random.default_rng(seed)
-    table, pairs, sampler = random_sampler(rng, per_frame)
+    table, pairs, sampler = random_sampler(rng, per_frame, max_triplets=most)
     if sampler is None:
         return  # no box of any paired frame is apart from another: nothing to sample
     for _ in range(5):

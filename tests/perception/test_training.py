@@ -76,15 +76,16 @@ def test_embeddings_are_unit_length_128d_by_default():
     torch.testing.assert_close(out.norm(dim=1), torch.ones(5))
 
 
-def test_resuming_from_a_checkpoint_reaches_the_same_state(tmp_path):
-    straight, _, _ = _trainer()
+@pytest.mark.parametrize("negatives", ["same_frame", "in_step"])
+def test_resuming_from_a_checkpoint_reaches_the_same_state(tmp_path, negatives):
+    straight, _, _ = _trainer(negatives=negatives)
     for _ in range(6):
         straight.step()
-    first, _, _ = _trainer()
+    first, _, _ = _trainer(negatives=negatives)
     for _ in range(3):
         first.step()
     torch.save(first.state(), tmp_path / "last.pt")
-    resumed, _, _ = _trainer(seed=0)
+    resumed, _, _ = _trainer(seed=0, negatives=negatives)
     resumed.load_state(torch.load(tmp_path / "last.pt", weights_only=False))
     for _ in range(3):
         resumed.step()
@@ -95,19 +96,30 @@ def test_resuming_from_a_checkpoint_reaches_the_same_state(tmp_path):
 
 
 def test_in_step_negatives_train_on_every_negative_of_the_step(monkeypatch):
-    trainer, _, _ = _trainer(negatives="in_step")
-    seen = []
+    trainer, _, table = _trainer(negatives="in_step")
+    handed = []
+
+    def spy(embeddings, indices_tuple):
+        handed.append(indices_tuple)
+        return loss(embeddings, indices_tuple=indices_tuple)
+
     loss = trainer.loss
-    monkeypatch.setattr(
-        trainer,
-        "loss",
-        lambda e, indices_tuple: seen.append(indices_tuple) or loss(e, indices_tuple=indices_tuple),
-    )
+    monkeypatch.setattr(trainer, "loss", spy)
+    crops = trainer.sampler.sample(np.random.default_rng(trainer.settings.seed)).ids
     trainer.step()
-    anchor, positive, negative = (x.numpy() for x in seen[0])
-    # Six objects a frame, each apart from the others: every other object of the anchor's
-    # frame among the step's crops is its negative, so an anchor has more than one.
-    assert len(anchor) > len(set(zip(anchor, positive)))
+    anchor, positive, negative = (x.numpy() for x in handed[0])
+    # Six objects a frame, all apart: each (anchor, positive) has every other crop of the
+    # anchor's frame among the step's for its negatives, each once.
+    frame = table.frame[crops]
+    for a, p in set(zip(anchor, positive)):
+        mine = negative[(anchor == a) & (positive == p)]
+        assert sorted(mine) == sorted(set(mine))
+        assert len(mine) == (frame == frame[a]).sum() - 1
+
+
+def test_an_unknown_negatives_kind_is_refused():
+    with pytest.raises(ValueError, match="in_step"):
+        TrainingSettings(negatives="instep")
 
 
 def test_the_miner_option_trains_on_association_labels():

@@ -17,6 +17,7 @@ from tools.config import (
     validated,
     with_overrides,
 )
+from tools.perception_stage import training_settings
 
 
 def _write(tmp_path: Path, text: str, name: str = "cfg.yaml") -> Path:
@@ -229,7 +230,5 @@ def test_sections_are_frozen():
 
 @pytest.mark.parametrize("negatives", ["same_frame", "in_step", "miner"])
 def test_the_configured_negatives_reach_the_trainer(negatives):
-    from tools.perception_stage import training_settings
-
     config = with_overrides(load_config(None), "perception.embedding", negatives=negatives)
     assert training_settings(config.perception.embedding).negatives == negatives

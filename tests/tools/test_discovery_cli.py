@@ -10,7 +10,11 @@ import numpy as np
 import pytest
 import yaml
 
+from perception.table import ProposalTable
+from tools.config import load_config
+from tools.fewshot_stage import load_detector, ssod_cluster
 from tools.objects_stage import OBJECTS_SCHEMA
+from tools.runs import run_sequence
 
 QUICK = (
     # Six training steps leave the embeddings close together: a small bandwidth parts them.
@@ -321,3 +325,27 @@ def test_a_run_without_poses_is_clustered_by_appearance_alone_with_a_warning(tmp
         assert proposal_places(tmp_path, unposed, None, DiscoveryConfig()) is None
     off = DiscoveryConfig(place_radius_m=0)
     assert proposal_places(tmp_path, unposed, None, off) is None  # no poses asked for
+
+
+def test_the_prototype_detector_holds_one_unit_mean_per_named_cluster(ssod, discovered, tmp_path):
+    root, _, _ = discovered
+    cfg = tmp_path / "proto.yaml"
+    cfg.write_text(QUICK.replace("fewshot: {", "fewshot: {cluster_detector: prototypes, "))
+    for name in ("g1", "g2"):
+        shutil.copytree(root / name, tmp_path / name)
+    code, _, err = ssod("-c", cfg, "fewshot", tmp_path / "g1", tmp_path / "g2")
+    assert code == 0, err
+    cluster = json.loads((tmp_path / "g2" / "metrics.json").read_text())["ssod_cluster"]
+    assert cluster["detector"] == "prototypes" and 0.0 <= cluster["map50"] <= 1.0
+    _, classifier, _ = load_detector(tmp_path / "g2" / "fewshot" / "detector_cluster.pt")
+    assert len(classifier.labels) == len(set(classifier.labels)) == cluster["named"]
+    np.testing.assert_allclose(np.linalg.norm(classifier.vectors, axis=1), 1.0, rtol=1e-5)
+    # Each prototype is the mean of its named cluster's members, as the oracle named them.
+    config = load_config(cfg)
+    seq = run_sequence(tmp_path / "g1", config)
+    table = ProposalTable.read(tmp_path / "g1" / "proposals.csv", len(seq))
+    target = ssod_cluster(tmp_path / "g1", seq, table, None, config.fewshot)["target"]
+    vectors = np.load(tmp_path / "g1" / "embeddings.npy")
+    for vector, label in zip(classifier.vectors, classifier.labels):
+        mean = vectors[target == label].mean(axis=0)
+        np.testing.assert_allclose(vector, mean / np.linalg.norm(mean), rtol=1e-5, atol=1e-6)
