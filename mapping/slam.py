@@ -20,6 +20,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 from evo.core.geometry import umeyama_alignment
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
 
 from mapping import posegraph
 from mapping.align import align_maps
@@ -33,7 +35,8 @@ MODES = ("gt", "estimate", "refine")
 
 @dataclass(frozen=True)
 class LoopSettings:
-    """Loop-closure candidates and their verification (distances in m, angles in degrees)."""
+    """Loop-closure candidates and their verification (distances in m, angles in degrees);
+    ``grid_per_frame``: a grid scan's loop checks per frame (0: its moves only)."""
 
     radius_m: float = 1.0
     angle_deg: float = 40.0
@@ -45,11 +48,13 @@ class LoopSettings:
     global_attempts: int = 3
     max_correction_m: float = 0.75
     point_sigma_m: float = 1.0
+    grid_per_frame: int = 2
 
 
 @dataclass(frozen=True)
 class GraphSettings:
-    """Keyframe selection and the noise of odometry edges between keyframes."""
+    """Keyframe selection, the noise of odometry edges between keyframes, and how far a grid
+    scan's frame may lie from its place (m; None: no check)."""
 
     keyframe_translation_m: float = 0.15
     keyframe_rotation_deg: float = 10.0
@@ -57,6 +62,7 @@ class GraphSettings:
     refine_prior_sigmas: tuple[float, ...] = (0.05, 0.05, 0.05, 0.1, 0.1, 0.1)
     robust_kernel: str = "cauchy"
     kernel_width: float = 1.0
+    place_tolerance_m: float | None = 0.1
 
 
 @dataclass
@@ -95,7 +101,7 @@ def estimate_poses(
     if mode == "refine" and not seq.has_poses:
         raise InputError(seq.path, "--poses refine needs given poses, and this sequence has none")
     if is_grid_scan(seq):  # in refine mode the given poses only place the scan (see below)
-        estimate = estimate_grid_poses(seq, policy, graph, progress, workers)
+        estimate = estimate_grid_poses(seq, policy, graph, progress, workers, loops)
         return estimate if mode == "estimate" else _in_given_frame(seq, estimate)
     clock = time.perf_counter()
     odometry, keyframes, kept, sources, lost = _odometry(seq, mode, policy, graph, progress)
@@ -400,10 +406,11 @@ def estimate_grid_poses(
     graph: GraphSettings = GraphSettings(),
     progress: Callable[[int, int], None] | None = None,
     workers: int = 1,
+    loops: LoopSettings = LoopSettings(),
 ) -> PoseEstimate:
     """Poses of a grid scan from its move pointers: every move registered from its nominal
     motion (``workers`` at once), a spanning tree for initial values, all moves as edges of one
-    pose graph."""
+    pose graph; with ``loops.grid_per_frame``, loops between frames the moves do not join."""
     clock = time.perf_counter()
     prepared = []
     for i, frame in enumerate(seq):
@@ -447,19 +454,128 @@ def estimate_grid_poses(
         nominal = [e for e in measured.values() if e.kind != "odometry"]
         _, used = _spanning_tree_poses(root, kept + nominal)
         start = {k: result.poses[k] for k in initial}
-        result = _optimised(start, kept + used, nodes[0], graph)
+        edges = kept + used
+        result = _optimised(start, edges, nodes[0], graph)
         sources["dropped"] = len(registered) - len(kept)
     seconds["graph"] = time.perf_counter() - clock
+    accepted, rejected = [], 0
+    if loops.grid_per_frame:
+        clock = time.perf_counter()
+        found = _grid_loops(policy, prepared, result, edges, set(moves), nodes[0], graph, loops,
+                            clouds, workers)  # fmt: skip
+        result, accepted, rejected = found
+        seconds["loops"] = time.perf_counter() - clock
+    off = _off_their_place(result.poses, _places(seq), graph.place_tolerance_m)
+    if off:
+        # Such a frame hangs on a registration nothing else contradicted and that its place
+        # refutes: its pose is unknown, and its edges must not pull on the rest.
+        nominal = [e for e in measured.values() if e.kind != "odometry"]
+        result = _solved_without(off, result, edges + accepted, nominal, graph)
+        sources["off_place"] = len(off)
     poses = [result.poses.get(i) for i in range(len(seq))]
     return PoseEstimate(
         poses=poses,
         mode="estimate",
-        keyframes=nodes,
-        lost_frames=[i for i in range(len(seq)) if i not in initial],
+        keyframes=[k for k in nodes if k in result.poses],
+        loops_accepted=len(accepted),
+        loops_rejected=rejected,
+        lost_frames=[i for i in range(len(seq)) if i not in result.poses],
         odometry_sources=dict(sources),
         graph_log=result.log_line(),
         seconds=seconds,
     )
+
+
+def _places(seq: Sequence) -> list[list[int]]:
+    """A grid scan's places: the frames its turns join (every heading at one position)."""
+    n = len(seq)
+    pairs = [(a, link.index) for a, links in seq.adjacency.items() for link in links
+             if link.move.startswith("rotate")]  # fmt: skip
+    rows, cols = (np.array(x, dtype=np.int64) for x in zip(*pairs)) if pairs else ([], [])
+    joined = coo_matrix((np.ones(len(rows)), (rows, cols)), shape=(n, n))
+    _, label = connected_components(joined, directed=False)
+    return [list(map(int, np.flatnonzero(label == k))) for k in np.unique(label)]
+
+
+def _off_their_place(poses: dict[int, np.ndarray], places: list[list[int]],
+                     tolerance_m: float | None) -> set[int]:  # fmt: skip
+    """Frames farther from their place's median position than ``tolerance_m``, or three times
+    the place's median spread where that is larger (a camera off the turning axis spreads a
+    place's headings on a circle); none where ``tolerance_m`` is None. A place needs three
+    posed frames for its median to outvote one."""
+    if tolerance_m is None:
+        return set()
+    off = set()
+    for place in places:
+        posed = [k for k in place if k in poses]
+        if len(posed) < 3:
+            continue
+        centres = np.array([poses[k][:3, 3] for k in posed])
+        spread = np.linalg.norm(centres - np.median(centres, axis=0), axis=1)
+        limit = max(tolerance_m, 3.0 * float(np.median(spread)))
+        off |= {k for k, d in zip(posed, spread) if d > limit}
+    return off
+
+
+def _solved_without(off: set[int], result, edges, nominal, graph: GraphSettings):
+    """The graph solved again from ``result`` without the frames ``off`` and their edges;
+    nominal moves bridge what that leaves apart, frames still unreached are left out."""
+    kept = [e for e in edges if e.i not in off and e.j not in off]
+    bridges = [e for e in nominal if e.i not in off and e.j not in off]
+    root = min(k for k in result.poses if k not in off)
+    reached, used = _spanning_tree_poses(root, kept + bridges)
+    present = {id(e) for e in kept}
+    kept = [e for e in kept if e.i in reached and e.j in reached]
+    kept += [e for e in used if id(e) not in present]
+    start = {k: result.poses[k] for k in reached}
+    return _optimised(start, kept, root, graph)
+
+
+def _grid_loops(policy, prepared, result, edges, moves: set[tuple[int, int]], fixed: int,
+                graph: GraphSettings, loops: LoopSettings, clouds, workers: int):  # fmt: skip
+    """(the solution, loop edges kept, loop checks refused) once frames the moves do not join
+    but the first solution places near one another in place and view are registered from it.
+
+    A grid scan's moves only tie neighbouring positions, so its poses drift along the grid as
+    a tour's drift along its path; positions two or more moves apart that face one way see the
+    same things, and registering them closes the grid's loops."""
+    candidates = _grid_loop_candidates(result.poses, moves, loops)
+
+    def near(pair: tuple[int, int]):
+        found = _near_loop(policy, pair[0], pair[1], prepared, result.poses, loops, clouds)
+        return None if found is FAR else found
+
+    found = in_order(near, candidates, workers)
+    accepted = [e for e in found if e is not None]
+    rejected = len(found) - len(accepted)
+    if not accepted:
+        return result, [], rejected
+    start = dict(result.poses)
+    solved = _optimised(start, edges + accepted, fixed, graph)
+    outliers = {id(e) for e in accepted if solved.edge_residuals[(e.i, e.j)] > 5.0}
+    if outliers:
+        accepted = [e for e in accepted if id(e) not in outliers]
+        solved = _optimised(start, edges + accepted, fixed, graph)
+    return solved, accepted, rejected + len(outliers)
+
+
+def _grid_loop_candidates(poses: dict[int, np.ndarray], moves: set[tuple[int, int]],
+                          loops: LoopSettings) -> list[tuple[int, int]]:  # fmt: skip
+    """Pairs (a, b), a > b, of posed frames within ``loops.radius_m`` and
+    ``loops.angle_deg`` of one another that no move joins: each frame's
+    ``loops.grid_per_frame`` nearest."""
+    frames = np.array(sorted(poses))
+    centres = np.array([poses[k][:3, 3] for k in frames])
+    views = np.array([poses[k][:3, 2] for k in frames])
+    out = []
+    for n, a in enumerate(frames):
+        dist = np.linalg.norm(centres[:n] - centres[n], axis=1)
+        angle = np.degrees(np.arccos(np.clip(views[:n] @ views[n], -1, 1)))
+        ok = np.flatnonzero((dist < loops.radius_m) & (angle < loops.angle_deg))
+        ok = [int(frames[m]) for m in ok[np.argsort(dist[ok])]
+              if (int(frames[m]), int(a)) not in moves]  # fmt: skip
+        out += [(int(a), b) for b in ok[: loops.grid_per_frame]]
+    return out
 
 
 def _optimised(initial, edges, fixed: int | None, graph: GraphSettings, priors=None):

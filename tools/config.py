@@ -260,6 +260,19 @@ class GraphConfig(Section):
     loop_point_sigma_m: float = Field(
         1.0, gt=0, description="Point noise that scales a loop's information matrix (m)."
     )
+    grid_place_tolerance_m: float | None = Field(
+        0.1,
+        gt=0,
+        description="Grid scans: a frame farther than this from its place (the median position "
+        "of the headings its turns join; or 3x their median spread, if larger) loses its pose "
+        "(m; null: never).",
+    )
+    grid_loops_per_frame: int = Field(
+        2,
+        ge=0,
+        description="Grid scans: loop checks per frame with earlier frames no move joins, "
+        "within loop_radius_m and loop_angle_deg of it in the first solution (0: moves only).",
+    )
 
 
 class TsdfConfig(Section):

@@ -54,6 +54,7 @@ def graph_settings(cfg: MappingConfig) -> tuple[GraphSettings, LoopSettings]:
         keyframe_rotation_deg=g.keyframe_rotation_deg,
         odometry_sigmas=tuple(g.odometry_sigmas),
         refine_prior_sigmas=tuple(g.refine_prior_sigmas),
+        place_tolerance_m=g.grid_place_tolerance_m,
         robust_kernel=g.robust_kernel,
         kernel_width=g.kernel_width,
     )
@@ -68,6 +69,7 @@ def graph_settings(cfg: MappingConfig) -> tuple[GraphSettings, LoopSettings]:
         global_attempts=g.loop_global_attempts,
         max_correction_m=g.loop_max_correction_m,
         point_sigma_m=g.loop_point_sigma_m,
+        grid_per_frame=g.grid_loops_per_frame,
     )
     return graph, loops
 

@@ -196,3 +196,94 @@ def test_refine_needs_given_poses(tiny_world):
     )
     with pytest.raises(InputError, match="needs given poses"):
         estimate_poses(bare, "refine", _policy())
+
+
+def test_grid_loop_candidates_are_near_aligned_pairs_no_move_joins():
+    from mapping.slam import LoopSettings, _grid_loop_candidates
+
+    poses = {i: make_T(np.eye(3), [0.3 * i, 0.0, 0.0]) for i in range(4)}
+    poses[4] = make_T(Rotation.from_euler("y", 90, degrees=True).as_matrix(), [0.3, 0.0, 0.0])
+    moves = {(0, 1), (1, 2), (2, 3), (1, 4)}
+    near = LoopSettings(radius_m=1.0, angle_deg=40.0, grid_per_frame=1)
+    assert _grid_loop_candidates(poses, moves, near) == [(2, 0), (3, 1)]  # 4 looks away
+    two = dataclasses.replace(near, grid_per_frame=2)
+    assert _grid_loop_candidates(poses, moves, two) == [(2, 0), (3, 1), (3, 0)]
+    assert _grid_loop_candidates(poses, moves, dataclasses.replace(two, radius_m=0.7)) == [
+        (2, 0),
+        (3, 1),
+    ]
+
+
+def test_grid_loops_pull_back_the_drift_of_biased_moves(exact_world, monkeypatch):
+    import mapping.slam as slam
+
+    seq = open_sequence(exact_world / "grid_1")
+    move_edge = slam._move_edge
+    bias = make_T(np.eye(3), [0.05, 0.0, 0.0])
+
+    def biased(*args, **kwargs):  # every registered move 5 cm off sideways: drift
+        edge = move_edge(*args, **kwargs)
+        if edge.kind != "odometry":
+            return edge
+        return dataclasses.replace(edge, T_i_j=edge.T_i_j @ bias)
+
+    monkeypatch.setattr(slam, "_move_edge", biased)
+    loops, none = slam.LoopSettings(grid_per_frame=2), slam.LoopSettings(grid_per_frame=0)
+    with open3d_threads(1):
+        moves_only = estimate_poses(seq, "estimate", _policy(), loops=none)
+        one, two = (estimate_poses(seq, "estimate", _policy(), loops=loops, workers=w)
+                    for w in (1, 2))  # fmt: skip
+    assert moves_only.loops_accepted == 0 and one.loops_accepted > 0
+    assert all(np.array_equal(a, b) for a, b in zip(one.poses, two.poses, strict=True))
+    assert (one.loops_accepted, one.loops_rejected) == (two.loops_accepted, two.loops_rejected)
+    before, after = _ate(seq, moves_only.poses), _ate(seq, one.poses)
+    assert after < 0.8 * before, (before, after)
+
+
+def test_frames_off_their_place_are_the_ones_far_from_its_median():
+    from mapping.slam import _off_their_place
+
+    def at(x, z):
+        return make_T(np.eye(3), [x, 0.0, z])
+
+    here = {k: at(0.002 * k, 0.0) for k in range(6)} | {6: at(0.12, 0.0)}
+    assert _off_their_place(here, [list(range(7))], 0.1) == {6}
+    assert _off_their_place(here, [list(range(7))], 0.2) == set()
+    assert _off_their_place(here, [list(range(7))], None) == set()
+    # A camera 0.15 m off the turning axis: its headings on a circle, one frame 0.6 m away.
+    angles = np.radians(np.arange(0, 360, 30))
+    circle = {k: at(0.15 * np.cos(a), 0.15 * np.sin(a)) for k, a in enumerate(angles)}
+    circle[5] = at(0.75, 0.0)
+    assert _off_their_place(circle, [list(range(12))], 0.1) == {5}
+    assert _off_their_place(circle | {20: at(5.0, 5.0)}, [[20, 21]], 0.1) == set()  # too few
+
+
+def test_a_frame_hung_on_one_wrong_registration_loses_its_pose(exact_world, monkeypatch):
+    import mapping.slam as slam
+    from mapping import posegraph
+
+    seq = open_sequence(exact_world / "grid_1")
+    frame = 7
+    cw = next(link.index for link in seq.adjacency[frame] if link.move == "rotate_cw")
+    move_edge, shift = slam._move_edge, make_T(np.eye(3), [0.4, 0.0, 0.0])
+
+    def hung(policy, prepared, a, b, nominal, graph, clouds=None):
+        edge = move_edge(policy, prepared, a, b, nominal, graph, clouds)
+        if frame not in (a, b):
+            return edge
+        if cw in (a, b):  # the one move registered, 40 cm wrong
+            assert edge.kind == "odometry"
+            return dataclasses.replace(edge, T_i_j=edge.T_i_j @ shift)
+        loose = (0.1, 0.1, 0.1, 0.25, 0.25, 0.25)  # every other move failed: nominal
+        return posegraph.PoseEdge(i=a, j=b, T_i_j=nominal, sigmas=loose, kind="loop", robust=True)
+
+    monkeypatch.setattr(slam, "_move_edge", hung)
+    never = slam.GraphSettings(place_tolerance_m=None)
+    with open3d_threads(1):
+        trusted, checked = (estimate_poses(seq, "estimate", _policy(), graph=g)
+                            for g in (never, slam.GraphSettings()))  # fmt: skip
+    apart = np.linalg.norm(trusted.poses[frame][:3, 3] - trusted.poses[cw][:3, 3])
+    assert apart > 0.3 and frame not in trusted.lost_frames  # nothing contradicts it
+    assert checked.poses[frame] is None and checked.lost_frames == [frame]
+    assert checked.odometry_sources["off_place"] == 1
+    assert _ate(seq, checked.poses) < 0.05  # the other frames, where they were
