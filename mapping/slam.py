@@ -54,7 +54,8 @@ class LoopSettings:
 @dataclass(frozen=True)
 class GraphSettings:
     """Keyframe selection, the noise of odometry edges between keyframes, and how far a grid
-    scan's frame may lie from its place (m; None: no check)."""
+    scan's frame may lie from its place (m, or 3x the place's median spread where larger; None:
+    no check)."""
 
     keyframe_translation_m: float = 0.15
     keyframe_rotation_deg: float = 10.0
@@ -452,10 +453,12 @@ def estimate_grid_poses(
             if (e.i, e.j) not in bad and (e.j, e.i) not in bad and e.i in initial and e.j in initial
         ]
         nominal = [e for e in measured.values() if e.kind != "odometry"]
-        _, used = _spanning_tree_poses(root, kept + nominal)
-        start = {k: result.poses[k] for k in initial}
-        edges = kept + used
-        result = _optimised(start, edges, nodes[0], graph)
+        # A frame whose only move was disowned has no nominal stand-in: it is lost.
+        reached, used = _spanning_tree_poses(root, kept + nominal)
+        start = {k: result.poses[k] for k in reached}
+        edges = [e for e in kept if e.i in reached and e.j in reached] + used
+        fixed = nodes[0] if nodes[0] in reached else min(reached)
+        result = _optimised(start, edges, fixed, graph)
         sources["dropped"] = len(registered) - len(kept)
     seconds["graph"] = time.perf_counter() - clock
     accepted, rejected = [], 0
@@ -519,14 +522,17 @@ def _off_their_place(poses: dict[int, np.ndarray], places: list[list[int]],
 
 def _solved_without(off: set[int], result, edges, nominal, graph: GraphSettings):
     """The graph solved again from ``result`` without the frames ``off`` and their edges;
-    nominal moves bridge what that leaves apart, frames still unreached are left out."""
+    nominal moves bridge what that leaves apart, frames still unreached are left out (lost, not
+    counted as off their place). No residual or place check follows: one pass."""
     kept = [e for e in edges if e.i not in off and e.j not in off]
     bridges = [e for e in nominal if e.i not in off and e.j not in off]
     root = min(k for k in result.poses if k not in off)
+    # Nominal moves only reach what the kept edges (loops too) leave apart.
+    tied, _ = _spanning_tree_poses(root, kept)
     reached, used = _spanning_tree_poses(root, kept + bridges)
     present = {id(e) for e in kept}
     kept = [e for e in kept if e.i in reached and e.j in reached]
-    kept += [e for e in used if id(e) not in present]
+    kept += [e for e in used if id(e) not in present and not (e.i in tied and e.j in tied)]
     start = {k: result.poses[k] for k in reached}
     return _optimised(start, kept, root, graph)
 
@@ -561,9 +567,9 @@ def _grid_loops(policy, prepared, result, edges, moves: set[tuple[int, int]], fi
 
 def _grid_loop_candidates(poses: dict[int, np.ndarray], moves: set[tuple[int, int]],
                           loops: LoopSettings) -> list[tuple[int, int]]:  # fmt: skip
-    """Pairs (a, b), a > b, of posed frames within ``loops.radius_m`` and
-    ``loops.angle_deg`` of one another that no move joins: each frame's
-    ``loops.grid_per_frame`` nearest."""
+    """Pairs (a, b), a > b (frame indices, not time: a grid scan has no order), of posed
+    frames within ``loops.radius_m`` and ``loops.angle_deg`` of one another that no move
+    joins: each frame's ``loops.grid_per_frame`` nearest."""
     frames = np.array(sorted(poses))
     centres = np.array([poses[k][:3, 3] for k in frames])
     views = np.array([poses[k][:3, 2] for k in frames])
@@ -572,7 +578,7 @@ def _grid_loop_candidates(poses: dict[int, np.ndarray], moves: set[tuple[int, in
         dist = np.linalg.norm(centres[:n] - centres[n], axis=1)
         angle = np.degrees(np.arccos(np.clip(views[:n] @ views[n], -1, 1)))
         ok = np.flatnonzero((dist < loops.radius_m) & (angle < loops.angle_deg))
-        ok = [int(frames[m]) for m in ok[np.argsort(dist[ok])]
+        ok = [int(frames[m]) for m in ok[np.argsort(dist[ok], kind="stable")]
               if (int(frames[m]), int(a)) not in moves]  # fmt: skip
         out += [(int(a), b) for b in ok[: loops.grid_per_frame]]
     return out

@@ -263,6 +263,7 @@ class GraphConfig(Section):
     grid_place_tolerance_m: float | None = Field(
         0.1,
         gt=0,
+        allow_inf_nan=False,
         description="Grid scans: a frame farther than this from its place (the median position "
         "of the headings its turns join; or 3x their median spread, if larger) loses its pose "
         "(m; null: never).",

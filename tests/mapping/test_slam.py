@@ -229,10 +229,12 @@ def test_grid_loops_pull_back_the_drift_of_biased_moves(exact_world, monkeypatch
 
     monkeypatch.setattr(slam, "_move_edge", biased)
     loops, none = slam.LoopSettings(grid_per_frame=2), slam.LoopSettings(grid_per_frame=0)
+    every = slam.GraphSettings(place_tolerance_m=None)  # every frame keeps its pose: loops alone
     with open3d_threads(1):
-        moves_only = estimate_poses(seq, "estimate", _policy(), loops=none)
-        one, two = (estimate_poses(seq, "estimate", _policy(), loops=loops, workers=w)
+        moves_only = estimate_poses(seq, "estimate", _policy(), every, none)
+        one, two = (estimate_poses(seq, "estimate", _policy(), every, loops, workers=w)
                     for w in (1, 2))  # fmt: skip
+    assert moves_only.lost_frames == one.lost_frames == []
     assert moves_only.loops_accepted == 0 and one.loops_accepted > 0
     assert all(np.array_equal(a, b) for a, b in zip(one.poses, two.poses, strict=True))
     assert (one.loops_accepted, one.loops_rejected) == (two.loops_accepted, two.loops_rejected)
@@ -256,6 +258,9 @@ def test_frames_off_their_place_are_the_ones_far_from_its_median():
     circle[5] = at(0.75, 0.0)
     assert _off_their_place(circle, [list(range(12))], 0.1) == {5}
     assert _off_their_place(circle | {20: at(5.0, 5.0)}, [[20, 21]], 0.1) == set()  # too few
+    three = {30: at(0.0, 0.0), 31: at(0.01, 0.0), 32: at(0.4, 0.0)}
+    assert _off_their_place(three, [[30, 31, 32]], 0.1) == {32}
+    assert _off_their_place(three, [[30, 32]], 0.1) == set()  # two cannot outvote each other
 
 
 def test_a_frame_hung_on_one_wrong_registration_loses_its_pose(exact_world, monkeypatch):
