@@ -18,9 +18,12 @@ import numpy as np
 
 @dataclass(frozen=True, eq=False)
 class Geometry:
-    """An object's shape in the world: ``points_m`` (N,3) kept points, ``centroid_m`` (3,),
-    axis-aligned box ``aabb_min_m``/``aabb_max_m`` (3,), oriented box ``obb_centre_m`` (3,),
-    ``obb_extent_m`` (3,) full side lengths and ``obb_R`` (3,3) its axes as columns."""
+    """An object's shape in the world: ``points_m`` (N,3) kept points, ``centroid_m`` (3,) its
+    centre, axis-aligned box ``aabb_min_m``/``aabb_max_m`` (3,), oriented box ``obb_centre_m``
+    (3,), ``obb_extent_m`` (3,) full side lengths and ``obb_R`` (3,3) its axes as columns.
+
+    The centre is the axis-aligned box's middle: the points are the surface the views saw, and
+    their mean leans to the faces most views saw."""
 
     points_m: np.ndarray
     centroid_m: np.ndarray
@@ -33,6 +36,32 @@ class Geometry:
     @property
     def volume_m3(self) -> float:
         return float(np.prod(np.maximum(self.aabb_max_m - self.aabb_min_m, 1e-4)))
+
+
+def supported_points(views_m: list[np.ndarray], voxel_m: float = 0.02,
+                     least_share: float = 0.1) -> tuple[np.ndarray, float]:  # fmt: skip
+    """The points of ``views_m`` (one (n,3) array of world points per member view) lying in a
+    ``voxel_m`` voxel that at least ``least_share`` of the views (two at the least) put points
+    in, (M,3), and the share of all the points they are (1.0 with no points; 0 keeps every
+    point).
+
+    An object's surface is seen by many of its views; a patch of shelf behind one box, or a
+    view placed by a poor pose, by one or two. Such a patch touching the object survives the
+    outlier filter and the largest component, and a few of them stretch an object's box past
+    any household object's. Views of different things (a cluster of shelf compartments) agree
+    on little of what they hold: the share tells them from one object's."""
+    views_m = [np.asarray(v, np.float64).reshape(-1, 3) for v in views_m]
+    points = np.concatenate(views_m) if views_m else np.zeros((0, 3))
+    if least_share <= 0 or not len(points):
+        return points, 1.0
+    view = np.repeat(np.arange(len(views_m)), [len(v) for v in views_m])
+    _, voxel = np.unique(np.floor(points / voxel_m).astype(np.int64), axis=0, return_inverse=True)
+    voxel = voxel.ravel()
+    seen_by = np.unique(np.stack([voxel, view], axis=1), axis=0)[:, 0]
+    support = np.bincount(seen_by, minlength=int(voxel.max()) + 1)
+    least = max(2, int(np.ceil(least_share * len(views_m))))
+    kept = support[voxel] >= least
+    return points[kept], float(kept.mean())
 
 
 def cleaned(
@@ -78,7 +107,7 @@ def geometry_of(points_m: np.ndarray) -> Geometry | None:
         obb = cloud.get_axis_aligned_bounding_box().get_oriented_bounding_box()
     return Geometry(
         points_m=points_m,
-        centroid_m=points_m.mean(axis=0),
+        centroid_m=(points_m.min(axis=0) + points_m.max(axis=0)) / 2,
         aabb_min_m=points_m.min(axis=0),
         aabb_max_m=points_m.max(axis=0),
         obb_centre_m=np.asarray(obb.center),

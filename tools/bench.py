@@ -459,8 +459,9 @@ def speed_rows(home: Path, config: SsodConfig, seed: int, frames: int, progress)
         row = {"render_fps_1core": render_fps_one_core(cfg, min(RENDER_FRAMES, frames))}
     scene = home / "tour" / "trajectory_1"
     for fmt in ("avd", "tum"):
-        fps, peak_half, peak_full = read_fps(scene, fmt)
+        fps, peak_ahead, peak_half, peak_full = read_fps(scene, fmt)
         row[f"read_fps_{fmt}"] = fps
+        row[f"read_peak_mb_ahead_{fmt}"] = peak_ahead
         row[f"read_peak_mb_half_{fmt}"] = peak_half
         row[f"read_peak_mb_full_{fmt}"] = peak_full
     row["read_peak_growth"] = max(
@@ -490,21 +491,32 @@ def render_fps_one_core(cfg, frames: int) -> float:
     return len(poses) / (time.perf_counter() - started)
 
 
-def read_fps(folder: Path, fmt: str) -> tuple[float, float, float]:
-    """Frames/s reading every frame, and tracemalloc peaks (MB) over the first half and all."""
+def read_fps(folder: Path, fmt: str) -> tuple[float, float, float, float]:
+    """Frames/s reading every frame as the stages read them (the next ones read ahead in a
+    thread) and that pass's traced peak (MB); then the traced peaks (MB) over the first half
+    and over all the frames read one by one.
+
+    How many frames the read-ahead holds at a given moment is the thread's timing, so its peak
+    moves by up to a frame's arrays between runs; read one by one, each frame allocates what
+    the last did, and a peak that grows with the frames is memory that does not stream."""
     seq = open_sequence(folder, fmt)
-    half = len(seq) // 2
     tracemalloc.start()
     started = time.perf_counter()
+    for frame in seq:
+        del frame
+    elapsed = time.perf_counter() - started
+    peak_ahead = tracemalloc.get_traced_memory()[1] / 1e6
+    tracemalloc.stop()
+    half = len(seq) // 2
+    tracemalloc.start()
     peak_half = 0.0
-    for i, frame in enumerate(seq):
+    for i, frame in enumerate(seq.frames(ahead=0)):
         del frame
         if i + 1 == half:
             peak_half = tracemalloc.get_traced_memory()[1] / 1e6
-    elapsed = time.perf_counter() - started
     peak_full = tracemalloc.get_traced_memory()[1] / 1e6
     tracemalloc.stop()
-    return len(seq) / elapsed, peak_half, peak_full
+    return len(seq) / elapsed, peak_ahead, peak_half, peak_full
 
 
 RESULTS_MD = "RESULTS.md"

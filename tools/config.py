@@ -629,6 +629,26 @@ class ObjectMapConfig(Section):
         description="Voxel of the object clouds (m); the cleaning's cost grows as"
         " its inverse cube.",
     )
+    support_voxel_m: float = Field(
+        0.02,
+        gt=0,
+        allow_inf_nan=False,
+        description="Voxel in which an object's member views are counted (m).",
+    )
+    support_share: float = Field(
+        0.1,
+        ge=0,
+        le=1,
+        description="An object keeps the points in voxels at least this share of its member"
+        " views (two at the least) put points in (0: every point).",
+    )
+    least_agreement: float = Field(
+        0.8,
+        ge=0,
+        le=1,
+        description="Objects whose points lie in such voxels in a lower share are dropped"
+        " (views of different things: furniture, mixed clusters; 0: never).",
+    )
     outlier_neighbours: int = Field(20, ge=1, description="Statistical outlier filter: neighbours.")
     outlier_std_ratio: float = Field(
         2.0, gt=0, description="Statistical outlier filter: spread (standard deviations) kept."

@@ -40,6 +40,7 @@ from discovery.objectmap import (
     geometry_of,
     merged_groups,
     nearest_centroid_errors,
+    supported_points,
 )
 from mapping import imageio
 from mapping.annotations import read_instance_boxes
@@ -54,6 +55,8 @@ from tools.perception_stage import iter_depth_views, posed_box_points, run_poses
 from tools.runs import merge_metrics, run_sequence, write_config
 
 Progress = Callable[..., None]
+# An object's geometry (None: too few points) and the share of its points its views agree on.
+Shape = tuple[Geometry | None, float]
 OBJECTS = "objects.json"
 MOVED = "moved.json"
 PLACE_POINTS = 400  # an object's points tested in scan B's depth: enough to outvote noise
@@ -125,8 +128,7 @@ def object_map(run: Path, config: SsodConfig, progress: Progress | None = None) 
     source, poses = run_poses(run, seq, cfg.poses)
     write_config(run, config)
     raw, crops = cluster_points(seq, table, cluster, vectors, poses, cfg, progress)
-    shapes = {c: geometry_of(cleaned(np.concatenate(p), **_cleaning(cfg)))
-              for c, p in raw.items() if p}  # fmt: skip
+    shapes = {c: shape_of(views, cfg) for c, views in raw.items() if views}
     groups, oversized = object_groups(shapes, raw, cfg)
     kept = sorted(c for group, _ in groups for c in group)
     objects, merged_label = [], np.where(np.isin(cluster, kept), cluster, -1)
@@ -153,25 +155,30 @@ def object_map(run: Path, config: SsodConfig, progress: Progress | None = None) 
     return metrics
 
 
-def _object_sized(shape: Geometry | None, cfg: ObjectMapConfig) -> bool:
-    """Enough points, and no side longer than a household object's (furniture, walls and
-    clusters of mixed views are not objects of the map)."""
-    if shape is None or len(shape.points_m) < cfg.min_points:
+def _object_sized(shape: Shape, cfg: ObjectMapConfig) -> bool:
+    """Enough points, views that agree on them, and no side longer than a household object's
+    (furniture, walls and clusters of mixed views are not objects of the map)."""
+    geometry, agreement = shape
+    if geometry is None or len(geometry.points_m) < cfg.min_points:
         return False
-    return float(np.max(shape.aabb_max_m - shape.aabb_min_m)) <= cfg.max_extent_m
+    if agreement < cfg.least_agreement:
+        return False
+    return float(np.max(geometry.aabb_max_m - geometry.aabb_min_m)) <= cfg.max_extent_m
 
 
 def object_groups(
-    shapes: dict[int, Geometry | None], raw: dict[int, list[np.ndarray]], cfg: ObjectMapConfig
+    shapes: dict[int, Shape], raw: dict[int, list[np.ndarray]], cfg: ObjectMapConfig
 ) -> tuple[list[tuple[list[int], Geometry]], list[int]]:
-    """The objects as (clusters, shape) from each cluster's cleaned ``shapes`` and ``raw``
-    points, and the clusters dropped as not object-sized.
+    """The objects as (clusters, geometry) from each cluster's ``shapes`` and ``raw`` points,
+    and the clusters dropped as not object-sized.
 
     Furniture and walls leave before the merge: they are not objects of the map, and an object
     merged with one would not be object-sized. Clusters whose fused points are not object-sized
     stay the objects they were."""
-    sized = {c: g for c, g in shapes.items() if _object_sized(g, cfg)}
-    enough = {c for c, g in shapes.items() if g is not None and len(g.points_m) >= cfg.min_points}
+    sized = {c: s[0] for c, s in shapes.items() if _object_sized(s, cfg)}
+    enough = {
+        c for c, (g, _) in shapes.items() if g is not None and len(g.points_m) >= cfg.min_points
+    }
     oversized = sorted(enough - set(sized))
     kept = sorted(sized)
     out = []
@@ -180,10 +187,19 @@ def object_groups(
         if len(group) == 1:
             out.append((group, sized[group[0]]))
             continue
-        fused = geometry_of(cleaned(np.concatenate([q for c in group for q in raw[c]]),
-                                    **_cleaning(cfg)))  # fmt: skip
-        out += [(group, fused)] if _object_sized(fused, cfg) else [([c], sized[c]) for c in group]
+        fused = shape_of([q for c in group for q in raw[c]], cfg)
+        out += (
+            [(group, fused[0])] if _object_sized(fused, cfg) else [([c], sized[c]) for c in group]
+        )
     return out, oversized
+
+
+def shape_of(views_m: list[np.ndarray], cfg: ObjectMapConfig) -> Shape:
+    """The geometry of an object whose member views put the world points ``views_m`` (one (n,3)
+    array each): the points enough of them agree on, cleaned; and the share of the points
+    those are."""
+    supported, agreement = supported_points(views_m, cfg.support_voxel_m, cfg.support_share)
+    return geometry_of(cleaned(supported, **_cleaning(cfg))), agreement
 
 
 def _cleaning(cfg: ObjectMapConfig) -> dict:

@@ -13,6 +13,7 @@ from discovery.objectmap import (
     nearest_centroid_errors,
     overlap,
     rigid_alignment,
+    supported_points,
 )
 from mapping.geometry import make_T, transform_points
 
@@ -32,6 +33,34 @@ def test_cleaning_keeps_the_object_and_drops_strays_and_a_smaller_blob():
     assert cleaned(cube[:5]).shape == (0, 3)
 
 
+def test_points_few_views_agree_on_leave_and_the_box_is_the_objects_again():
+    rng = np.random.default_rng(3)
+    centre = np.array([1.0, 2.0, 0.5])
+    views = [_cube(rng, centre, n=400) for _ in range(20)]
+    # Two views each carry a patch of shelf touching the object, one to each side: a
+    # continuous surface the outlier filter and the largest component keep.
+    views[3] = np.vstack([views[3], _slab(rng, centre + [0.2, 0, -0.04], [0.3, 0.1, 0.02])])
+    views[8] = np.vstack([views[8], _slab(rng, centre - [0.2, 0, 0.04], [0.3, 0.1, 0.02])])
+    stretched = geometry_of(cleaned(np.concatenate(views)))
+    assert stretched.aabb_max_m[0] - stretched.aabb_min_m[0] > 0.4
+    kept, agreement = supported_points(views, voxel_m=0.02, least_share=0.1)
+    assert agreement > 0.8  # the two patches are 13 % of the points
+    shape = geometry_of(cleaned(kept))
+    np.testing.assert_allclose(shape.aabb_max_m - shape.aabb_min_m, 0.1, atol=0.02)
+    np.testing.assert_allclose(shape.centroid_m, centre, atol=0.005)
+    every, agreement = supported_points(views, least_share=0)
+    assert len(every) == sum(len(v) for v in views) and agreement == 1.0
+    assert supported_points(views[:1], least_share=0.1)[1] == 0.0  # one view cannot agree
+    assert supported_points([], least_share=0.1)[0].shape == (0, 3)
+    # Views of twenty different things agree on nothing of what they hold.
+    apart = [_cube(rng, centre + [0.3 * k, 0, 0], n=400) for k in range(20)]
+    assert supported_points(apart, voxel_m=0.02, least_share=0.1)[1] == 0.0
+
+
+def _slab(rng, centre, sides, n=600):
+    return rng.uniform(-0.5, 0.5, (n, 3)) * sides + centre
+
+
 def test_geometry_of_a_box_recovers_centre_and_sides():
     rng = np.random.default_rng(1)
     angle = 0.5
@@ -42,6 +71,11 @@ def test_geometry_of_a_box_recovers_centre_and_sides():
     np.testing.assert_allclose(np.sort(g.obb_extent_m), [0.06, 0.2, 0.3], atol=0.01)
     assert (g.aabb_min_m <= g.centroid_m).all() and (g.centroid_m <= g.aabb_max_m).all()
     assert geometry_of(np.zeros((3, 3))) is None
+    # A box whose front face the views saw ten times as often: its centre stays the box's.
+    front = rng.uniform([-0.1, -0.1, -0.1], [0.1, -0.09, 0.1], (9000, 3))
+    g = geometry_of(np.vstack([rng.uniform(-0.1, 0.1, (1000, 3)), front]))
+    np.testing.assert_allclose(g.centroid_m, 0, atol=0.005)
+    assert g.points_m.mean(axis=0)[1] < -0.07
 
 
 def test_overlapping_objects_merge_transitively_and_apart_ones_do_not():

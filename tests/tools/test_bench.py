@@ -130,3 +130,18 @@ def test_a_world_is_reused_while_its_config_is_unchanged(quick_bench):
     row, _ = bench.house_world(folder, bench.house_synth(config, 3, 24, ["grid"]), None)
     assert row["world_reused"] and "world_seconds" not in row
     assert (folder / "world.json").stat().st_mtime_ns == stamp
+
+
+def test_reading_peaks_grow_only_for_a_reader_that_keeps_its_frames(tiny_world, monkeypatch):
+    from mapping.sequence import Sequence
+    from tools.bench import read_fps
+
+    scene = tiny_world / "trajectory_1"
+    fps, ahead, half, full = read_fps(scene, "auto")
+    assert fps > 0 and ahead > 0
+    assert full == pytest.approx(half, rel=0.02)  # one frame's arrays at a time, every frame
+
+    kept, frame = [], Sequence.frame
+    monkeypatch.setattr(Sequence, "frame", lambda self, i: kept.append(frame(self, i)) or kept[-1])
+    _, _, half, full = read_fps(scene, "auto")
+    assert full > 1.6 * half  # 30 frames held against 15

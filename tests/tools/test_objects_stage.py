@@ -6,25 +6,28 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from discovery.objectmap import geometry_of, merged_groups
+from discovery.objectmap import geometry_of, merged_groups, supported_points
 from tools.config import ObjectMapConfig, SsodConfig
-from tools.objects_stage import object_groups, place_evidences
+from tools.objects_stage import object_groups, place_evidences, shape_of
 
 
-def _box(rng, centre, sides, n=4000):
-    return rng.uniform(-np.asarray(sides) / 2, np.asarray(sides) / 2, (n, 3)) + centre
+def _box(rng, centre, sides, n=4000, views=5):
+    """``views`` views of a box's points: each member of a cluster sees the whole of it."""
+    points = rng.uniform(-np.asarray(sides) / 2, np.asarray(sides) / 2, (n, 3)) + centre
+    return np.array_split(points, views)
 
 
 def _shapes(raw):
-    return {c: geometry_of(np.concatenate(p)) for c, p in raw.items()}
+    # The clouds as they are (no voxels, no outlier filter): the boxes are the drawn ones.
+    return {c: (geometry_of(np.concatenate(v)), supported_points(v)[1]) for c, v in raw.items()}
 
 
 def test_a_shelf_is_dropped_and_the_object_on_it_kept_whole():
     rng = np.random.default_rng(0)
     raw = {
-        0: [_box(rng, [0, 0, 0.5], [1.2, 0.4, 1.0], 20000)],  # a shelf
-        1: [_box(rng, [0.1, 0, 0.6], [0.1, 0.1, 0.2])],  # a bottle on it
-        2: [_box(rng, [0.11, 0.01, 0.6], [0.1, 0.1, 0.2])],  # the bottle, another cluster
+        0: _box(rng, [0, 0, 0.5], [1.2, 0.4, 1.0], 20000),  # a shelf
+        1: _box(rng, [0.1, 0, 0.6], [0.1, 0.1, 0.2]),  # a bottle on it
+        2: _box(rng, [0.11, 0.01, 0.6], [0.1, 0.1, 0.2]),  # the bottle, another cluster
     }
     groups, oversized = object_groups(_shapes(raw), raw, ObjectMapConfig())
     assert oversized == [0]
@@ -35,15 +38,29 @@ def test_a_shelf_is_dropped_and_the_object_on_it_kept_whole():
 def test_clusters_whose_union_is_not_object_sized_stay_apart():
     rng = np.random.default_rng(1)
     raw = {
-        3: [_box(rng, [0, 0, 0], [0.5, 0.1, 0.1])],
-        4: [_box(rng, [0.3, 0, 0], [0.5, 0.1, 0.1])],  # IoU 0.25 with 3; together 0.8 m
-        5: [_box(rng, [2, 0, 0], [0.1, 0.1, 0.1], 20)],  # under min_points
+        3: _box(rng, [0, 0, 0], [0.5, 0.1, 0.1]),
+        4: _box(rng, [0.3, 0, 0], [0.5, 0.1, 0.1]),  # IoU 0.25 with 3; together 0.8 m
+        5: _box(rng, [2, 0, 0], [0.1, 0.1, 0.1], 20),  # under min_points
     }
     cfg = ObjectMapConfig(merge_overlap=0.2)
     shapes = _shapes(raw)
-    assert merged_groups([shapes[3], shapes[4]], cfg.merge_overlap) == [[0, 1]]  # they would merge
+    assert merged_groups([shapes[3][0], shapes[4][0]], cfg.merge_overlap) == [[0, 1]]  # would merge
     groups, oversized = object_groups(shapes, raw, cfg)
     assert [g for g, _ in groups] == [[3], [4]] and oversized == []
+
+
+def test_a_cluster_whose_views_hold_different_things_is_no_object():
+    rng = np.random.default_rng(2)
+    # Ten views of ten shelf compartments side by side (each seen once) against ten views of
+    # one can; the compartments' fused points are object-sized once trimmed to 0.5 m.
+    compartments = [_box(rng, [0.05 * k, 0, 0], [0.05, 0.2, 0.2], 800, 1)[0] for k in range(10)]
+    can = _box(rng, [1, 1, 0], [0.07, 0.07, 0.12], 4000, 10)
+    cfg = ObjectMapConfig()
+    shapes = {6: shape_of(compartments, cfg), 7: shape_of(can, cfg)}
+    assert shapes[6][1] < cfg.least_agreement <= shapes[7][1]
+    groups, oversized = object_groups(shapes, {6: compartments, 7: can}, cfg)
+    assert [g for g, _ in groups] == [[7]]
+    np.testing.assert_allclose(groups[0][1].centroid_m, [1, 1, 0], atol=0.01)
 
 
 def test_without_scan_b_s_frames_what_moved_falls_back_to_matching(tmp_path):
