@@ -1,12 +1,13 @@
 """Discovered objects placed in the map: cleaned 3D points, boxes, merging, centroid error.
 
 A cluster's members are views of (mostly) one object; their foreground depth points moved to
-the world by their frames' poses are that object's points. Stray points (a background pixel at
-a box's edge, a view with a poor pose) are removed by Open3D's statistical outlier filter and by
-keeping the largest DBSCAN component. Instances split across clusters (the paper saw it) meet
-again in the map: objects whose boxes nearly coincide (3D IoU) are merged. Not a box inside a
-larger one: a small object's cluster beside a patch of shelf or wall that another cluster holds
-lies inside that cluster's box, and would vanish into it.
+the world by their frames' poses are that object's points. What few of its views agree on (a
+patch of shelf behind one box, a view with a poor pose) leaves first (``supported_points``),
+then stray points by Open3D's statistical outlier filter and the largest DBSCAN component.
+Instances split across clusters (the paper saw it) meet again in the map: objects whose boxes
+nearly coincide (3D IoU) are merged. Not a box inside a larger one: a small object's cluster
+beside a patch of shelf or wall that another cluster holds lies inside that cluster's box, and
+would vanish into it.
 """
 
 from __future__ import annotations
@@ -40,17 +41,17 @@ class Geometry:
 
 def supported_points(views_m: list[np.ndarray], voxel_m: float = 0.02,
                      least_share: float = 0.1) -> tuple[np.ndarray, float]:  # fmt: skip
-    """The points of ``views_m`` (one (n,3) array of world points per member view) lying in a
-    ``voxel_m`` voxel that at least ``least_share`` of the views (two at the least) put points
-    in, (M,3), and the share of all the points they are (1.0 with no points; 0 keeps every
-    point).
+    """The points of ``views_m`` (one (n,3) array of world points per view; empty ones do not
+    count) lying in a ``voxel_m`` voxel that at least ``least_share`` of the views (two at the
+    least) put points in, (M,3), and the share of all the points they are (1.0 with no points;
+    0 keeps every point).
 
     An object's surface is seen by many of its views; a patch of shelf behind one box, or a
     view placed by a poor pose, by one or two. Such a patch touching the object survives the
     outlier filter and the largest component, and a few of them stretch an object's box past
     any household object's. Views of different things (a cluster of shelf compartments) agree
     on little of what they hold: the share tells them from one object's."""
-    views_m = [np.asarray(v, np.float64).reshape(-1, 3) for v in views_m]
+    views_m = [v for v in (np.asarray(v, np.float64).reshape(-1, 3) for v in views_m) if len(v)]
     points = np.concatenate(views_m) if views_m else np.zeros((0, 3))
     if least_share <= 0 or not len(points):
         return points, 1.0

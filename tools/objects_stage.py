@@ -1,8 +1,10 @@
 """The object map of a run folder (``ssod export``) and what moved between two (``ssod moved``).
 
 ``object_map`` turns each cluster of ``clusters.json`` into a 3D object: its members'
-foreground depth points moved to the map frame by the run's poses, cleaned, dropped unless
-object-sized (``objects.max_extent_m``: furniture and walls cluster too), merged with the
+foreground depth points moved to the map frame by the run's poses, kept where enough of its
+views agree on them (``objects.support_share``), cleaned, dropped unless object-sized
+(``objects.max_extent_m``: furniture and walls cluster too) and its views agree on most of
+its points (``objects.least_agreement``: views of different things do not), merged with the
 objects of other clusters that occupy the same place. It writes ``objects.json`` (schema in
 ``OBJECTS_SCHEMA`` and the README), ``objects/object_NNNN.ply`` and ``.png`` (the points and a
 representative crop of each object) and ``object_map.ply`` (the fused map, objects coloured).
@@ -176,9 +178,8 @@ def object_groups(
     merged with one would not be object-sized. Clusters whose fused points are not object-sized
     stay the objects they were."""
     sized = {c: s[0] for c, s in shapes.items() if _object_sized(s, cfg)}
-    enough = {
-        c for c, (g, _) in shapes.items() if g is not None and len(g.points_m) >= cfg.min_points
-    }
+    # Counted before the vote: a cluster whose views agree on nothing is dropped, not absent.
+    enough = {c for c in shapes if sum(len(v) for v in raw.get(c, [])) >= cfg.min_points}
     oversized = sorted(enough - set(sized))
     kept = sorted(sized)
     out = []
@@ -209,8 +210,10 @@ def _cleaning(cfg: ObjectMapConfig) -> dict:
 
 
 def cluster_points(seq: Sequence, table, cluster, vectors, poses, cfg, progress=None):
-    """({cluster: [world points (n,3) of each member]}, {cluster: crop PNG bytes of its most
-    typical member}) over one pass through the frames holding clustered proposals."""
+    """({cluster: [world points (n,3) of its members in each frame holding any]}, {cluster: crop
+    PNG bytes of its most typical member}) over one pass through the frames holding clustered
+    proposals. A frame is one view however many of its proposals a cluster holds: the vote
+    counts what separate views agree on, and overlapping boxes share their points."""
     import cv2
 
     clustered = np.flatnonzero(cluster >= 0)
@@ -224,16 +227,21 @@ def cluster_points(seq: Sequence, table, cluster, vectors, poses, cfg, progress=
     found = posed_box_points(seq, table, cluster >= 0, poses, cfg.depth_width, cfg.foreground_m,
                              progress, "object points")  # fmt: skip
     for frame, T, ids, inside in found:
+        seen: dict[int, list[np.ndarray]] = {}
         for k, i in enumerate(ids):
-            pts = inside.points[inside.index[inside.starts[k] : inside.starts[k + 1]]]
-            if len(pts):
-                raw[int(cluster[i])].append(transform_points(T, pts))
+            seen.setdefault(int(cluster[i]), []).append(
+                inside.index[inside.starts[k] : inside.starts[k + 1]]
+            )
             if int(i) in typical:
                 x0, y0, x1, y1 = (int(round(float(v))) for v in table.boxes_xyxy_px[i])
                 patch = frame.rgb[max(0, y0) : max(y0 + 1, y1), max(0, x0) : max(x0 + 1, x1)]
                 ok, png = cv2.imencode(".png", np.ascontiguousarray(patch[:, :, ::-1]))
                 if ok:
                     crops[typical[int(i)]] = png.tobytes()
+        for c, parts in seen.items():
+            pts = inside.points[np.unique(np.concatenate(parts))]
+            if len(pts):
+                raw[c].append(transform_points(T, pts))
     return raw, crops
 
 

@@ -51,6 +51,8 @@ def test_points_few_views_agree_on_leave_and_the_box_is_the_objects_again():
     every, agreement = supported_points(views, least_share=0)
     assert len(every) == sum(len(v) for v in views) and agreement == 1.0
     assert supported_points(views[:1], least_share=0.1)[1] == 0.0  # one view cannot agree
+    empty = [np.zeros((0, 3))] * 27  # members with no depth raise no bar
+    assert supported_points(views[:3] + empty)[1] == supported_points(views[:3])[1] > 0.9
     assert supported_points([], least_share=0.1)[0].shape == (0, 3)
     # Views of twenty different things agree on nothing of what they hold.
     apart = [_cube(rng, centre + [0.3 * k, 0, 0], n=400) for k in range(20)]

@@ -25,11 +25,13 @@ def _shapes(raw):
 def test_a_shelf_is_dropped_and_the_object_on_it_kept_whole():
     rng = np.random.default_rng(0)
     raw = {
-        0: _box(rng, [0, 0, 0.5], [1.2, 0.4, 1.0], 20000),  # a shelf
+        0: _box(rng, [0, 0, 0.5], [1.2, 0.02, 1.0], 20000),  # a shelf's face, seen whole by each
         1: _box(rng, [0.1, 0, 0.6], [0.1, 0.1, 0.2]),  # a bottle on it
         2: _box(rng, [0.11, 0.01, 0.6], [0.1, 0.1, 0.2]),  # the bottle, another cluster
     }
-    groups, oversized = object_groups(_shapes(raw), raw, ObjectMapConfig())
+    shapes = _shapes(raw)
+    assert shapes[0][1] >= ObjectMapConfig().least_agreement  # dropped for its size alone
+    groups, oversized = object_groups(shapes, raw, ObjectMapConfig())
     assert oversized == [0]
     assert [g for g, _ in groups] == [[1, 2]]
     assert np.max(groups[0][1].aabb_max_m - groups[0][1].aabb_min_m) < 0.3
