@@ -56,9 +56,12 @@ def supported_points(views_m: list[np.ndarray], voxel_m: float = 0.02,
     if least_share <= 0 or not len(points):
         return points, 1.0
     view = np.repeat(np.arange(len(views_m)), [len(v) for v in views_m])
-    _, voxel = np.unique(np.floor(points / voxel_m).astype(np.int64), axis=0, return_inverse=True)
-    voxel = voxel.ravel()
-    seen_by = np.unique(np.stack([voxel, view], axis=1), axis=0)[:, 0]
+    cell = np.floor(points / voxel_m).astype(np.int64)
+    cell -= cell.min(axis=0)
+    # One integer a voxel, and one a (voxel, view) pair: 1-D uniques, not row-wise ones.
+    key = np.ravel_multi_index(cell.T, tuple(cell.max(axis=0) + 1))
+    _, voxel = np.unique(key, return_inverse=True)
+    seen_by = np.unique(voxel * len(views_m) + view) // len(views_m)
     support = np.bincount(seen_by, minlength=int(voxel.max()) + 1)
     least = max(2, int(np.ceil(least_share * len(views_m))))
     kept = support[voxel] >= least
