@@ -57,8 +57,8 @@ TARGETS = {
     "association_frame_pairs_per_s_50": (">=", 100.0),
     "embedding_retrieval_r1": (">=", 0.60),
     "embedding_r1_vs_untrained": (">=", 2.0),
-    # 2,000 steps of >= 64 crops in <= 5 minutes on 2 cores (issue 4), as a rate: the bench
-    # trains BENCH_PRESET's steps, each the size of the default's.
+    # 2,000 steps of >= 64 crops in <= 5 minutes on 2 cores (issue 4), as a rate over the
+    # default's 2,000 steps the bench trains.
     "embedding_steps_per_s": (">=", 2000 / 300),
     "discovery_precision": (">=", 0.95),
     "discovery_recall": (">=", 0.75),

@@ -21,6 +21,7 @@ from rich.table import Table
 from mapping.errors import NO_SPACE, NO_SPACE_PROBLEM, InputError
 from tools.config import (
     BENCH_PRESET,
+    BENCH_QUICK_PRESET,
     DEMO_PRESET,
     SsodConfig,
     commented_yaml,
@@ -765,14 +766,18 @@ def bench_command(
     frames: Annotated[int | None, typer.Option("--frames", help="Frames of each scan.")] = None,
     quick: Annotated[
         bool,
-        typer.Option("--quick", help="The first house only, bench.quick_frames a scan, no tour."),
+        typer.Option(
+            "--quick",
+            help="The first house only, bench.quick_frames a scan, 400 training steps, no tour.",
+        ),
     ] = False,
 ) -> None:
     """Run the benchmark suite (three houses, each through `ssod run`, the baselines and a
     robot tour); results.json and RESULTS.md (tables by stage) are written."""
     from tools.bench import run_bench
 
-    config = with_overrides(load_config(State.config_path, BENCH_PRESET), "bench",
+    preset = BENCH_QUICK_PRESET if quick else BENCH_PRESET
+    config = with_overrides(load_config(State.config_path, preset), "bench",
                             out=str(out) if out else None,
                             **{"quick_frames" if quick else "frames": frames})  # fmt: skip
     results = _run_stage(run_bench, config, quick=quick)

@@ -779,11 +779,17 @@ def merged(base: dict, over: dict) -> dict:
 
 
 # What ``ssod bench`` changes from the defaults, so three houses fit in 45 minutes on two cores:
-# the demo's training and few-shot budget, association scored with both pose sources.
+# the demo's few-shot budget. Training is the default's 2,000 steps: the figures after it are
+# those of the embedding a user gets (on tuning worlds 16, 18, 19, 21, 22 at two training
+# seeds, 400 steps left retrieval, SSOD-Cluster and discovery's precision lower; README).
 BENCH_PRESET: dict = {
-    "perception": {"embedding": {"steps": 400, "lr_decay_every": 200}},
     "fewshot": {"draws": 2, "supervised_shots": [1], "supervised_steps": 100},
 }
+
+# ``ssod bench --quick``, a smoke test of ten minutes: a fifth of the training too.
+BENCH_QUICK_PRESET: dict = merged(
+    BENCH_PRESET, {"perception": {"embedding": {"steps": 400, "lr_decay_every": 200}}}
+)
 
 
 # What ``ssod demo`` changes from the defaults so the whole pipeline fits in ten minutes on two
@@ -798,8 +804,12 @@ DEMO_PRESET: dict = merged(
         # stage ran on it: seed 0's four rooms leave 22 such boxes in scan 1 (README, "The
         # demo").
         "synth": {"seed": 23, "captures": ["grid"]},
-        # The ground-truth-pose association beside the estimated one is `ssod compare`'s job.
-        "perception": {"association": {"evaluate_gt_poses": False}},
+        "perception": {
+            # A fifth of the default's training: the demo's ten minutes.
+            "embedding": {"steps": 400, "lr_decay_every": 200},
+            # The ground-truth-pose association beside the estimated one is `ssod compare`'s.
+            "association": {"evaluate_gt_poses": False},
+        },
     },
 )
 

@@ -10,6 +10,9 @@ from pydantic import BaseModel, Field
 
 from mapping.errors import InputError
 from tools.config import (
+    BENCH_PRESET,
+    BENCH_QUICK_PRESET,
+    DEMO_PRESET,
     SsodConfig,
     SynthConfig,
     commented_yaml,
@@ -221,6 +224,17 @@ def test_with_overrides_revalidates():
         with_overrides(SsodConfig(), "synth", instances=0)
     with pytest.raises(InputError, match=r"synth\.bogus"):
         with_overrides(SsodConfig(), "synth", bogus=1)
+
+
+def test_the_bench_trains_as_a_user_does_and_its_quick_form_as_the_demo():
+    default = SsodConfig().perception.embedding
+    bench = load_config(None, BENCH_PRESET).perception.embedding
+    assert (bench.steps, bench.lr_decay_every) == (default.steps, default.lr_decay_every)
+    quick = load_config(None, BENCH_QUICK_PRESET)
+    demo = load_config(None, DEMO_PRESET)
+    assert quick.perception.embedding == demo.perception.embedding
+    assert quick.perception.embedding.steps < default.steps
+    assert quick.fewshot == demo.fewshot == load_config(None, BENCH_PRESET).fewshot
 
 
 def test_sections_are_frozen():
