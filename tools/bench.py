@@ -2,17 +2,17 @@
 
 Each house (``bench.seeds``, never used for tuning) is generated with two grid scans (the
 second moves objects) and goes through ``ssod run`` (``tools.pipeline``) as a user's would:
-scan 1 trains, scan 2 tests, poses estimated, under ``BENCH_PRESET``. Its figures are the
-run's metrics and timings and what the pipeline does not compute: the paper's association rule
-over a sweep of IoU thresholds (ground-truth poses), association's rate at 50 proposals a
-frame, and scan 1's object map with ground-truth poses. The first house's scan 1 is also
-captured as a robot tour, mapped by the mapping stage and by its baselines (KISS-ICP alone,
-Open3D RGB-D odometry alone), and timed for rendering and reading; last, mean-shift on 20,000
-embeddings. ``--quick`` is the first house alone, its scans ``bench.quick_frames`` long, no
-tour. Worlds and runs stay under ``houses/<seed>/`` beside the results (a world is reused
-while its config is unchanged; the runs start afresh). Results go to ``bench.out`` as JSON and
-``RESULTS.md`` beside it (both written atomically), each figure with its target and whether
-it was met.
+scan 1 trains, scan 2 tests, poses estimated, under ``BENCH_PRESET`` (``BENCH_QUICK_PRESET``
+with ``--quick``). Its figures are the run's metrics and timings and what the pipeline does
+not compute: the paper's association rule over a sweep of IoU thresholds (ground-truth
+poses), association's rate at 50 proposals a frame, and scan 1's object map with ground-truth
+poses. The first house's scan 1 is also captured as a robot tour, mapped by the mapping stage
+and by its baselines (KISS-ICP alone, Open3D RGB-D odometry alone), and timed for rendering
+and reading; last, mean-shift on 20,000 embeddings. ``--quick`` is the first house alone, its
+scans ``bench.quick_frames`` long, no tour. Worlds and runs stay under ``houses/<seed>/``
+beside the results (a world is reused while its config is unchanged; the runs start afresh).
+Results go to ``bench.out`` as JSON and ``RESULTS.md`` beside it (both written atomically),
+each figure with its target and whether it was met.
 """
 
 from __future__ import annotations
