@@ -19,20 +19,22 @@ import numpy as np
 
 @dataclass(frozen=True, eq=False)
 class Geometry:
-    """An object's shape in the world: ``points_m`` (N,3) kept points, ``centroid_m`` (3,) its
-    centre, axis-aligned box ``aabb_min_m``/``aabb_max_m`` (3,), oriented box ``obb_centre_m``
-    (3,), ``obb_extent_m`` (3,) full side lengths and ``obb_R`` (3,3) its axes as columns.
-
-    The centre is the axis-aligned box's middle: the points are the surface the views saw, and
-    their mean leans to the faces most views saw."""
+    """An object's shape in the world: ``points_m`` (N,3) kept points, axis-aligned box
+    ``aabb_min_m``/``aabb_max_m`` (3,), oriented box ``obb_centre_m`` (3,), ``obb_extent_m``
+    (3,) full side lengths and ``obb_R`` (3,3) its axes as columns."""
 
     points_m: np.ndarray
-    centroid_m: np.ndarray
     aabb_min_m: np.ndarray
     aabb_max_m: np.ndarray
     obb_centre_m: np.ndarray
     obb_extent_m: np.ndarray
     obb_R: np.ndarray
+
+    @property
+    def centroid_m(self) -> np.ndarray:
+        """(3,) the object's centre, the axis-aligned box's middle: the points are the surface
+        the views saw, and their mean leans to the faces most views saw."""
+        return (self.aabb_min_m + self.aabb_max_m) / 2
 
     @property
     def volume_m3(self) -> float:
@@ -111,7 +113,6 @@ def geometry_of(points_m: np.ndarray) -> Geometry | None:
         obb = cloud.get_axis_aligned_bounding_box().get_oriented_bounding_box()
     return Geometry(
         points_m=points_m,
-        centroid_m=(points_m.min(axis=0) + points_m.max(axis=0)) / 2,
         aabb_min_m=points_m.min(axis=0),
         aabb_max_m=points_m.max(axis=0),
         obb_centre_m=np.asarray(obb.center),

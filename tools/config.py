@@ -786,16 +786,18 @@ BENCH_PRESET: dict = {
     "fewshot": {"draws": 2, "supervised_shots": [1], "supervised_steps": 100},
 }
 
-# ``ssod bench --quick``, a smoke test of ten minutes: a fifth of the training too.
-BENCH_QUICK_PRESET: dict = merged(
-    BENCH_PRESET, {"perception": {"embedding": {"steps": 400, "lr_decay_every": 200}}}
-)
+# A fifth of the default's training, for the runs that must fit in ten minutes on two cores.
+SHORT_TRAINING: dict = {"perception": {"embedding": {"steps": 400, "lr_decay_every": 200}}}
+
+# ``ssod bench --quick``, a smoke test of ten minutes.
+BENCH_QUICK_PRESET: dict = merged(BENCH_PRESET, SHORT_TRAINING)
 
 
 # What ``ssod demo`` changes from the defaults so the whole pipeline fits in ten minutes on two
-# cores (the README's figure); a --config file goes over it.
+# cores (the README's figure): the quick bench's budget and the house; a --config file goes
+# over it.
 DEMO_PRESET: dict = merged(
-    BENCH_PRESET,
+    BENCH_QUICK_PRESET,
     {
         # Each scan's grid capture: the robot looks around at every place; the tour sees a few
         # rooms only. House 23 (two rooms, 32 instances) was picked among seeds 1-40 by how
@@ -804,12 +806,8 @@ DEMO_PRESET: dict = merged(
         # stage ran on it: seed 0's four rooms leave 22 such boxes in scan 1 (README, "The
         # demo").
         "synth": {"seed": 23, "captures": ["grid"]},
-        "perception": {
-            # A fifth of the default's training: the demo's ten minutes.
-            "embedding": {"steps": 400, "lr_decay_every": 200},
-            # The ground-truth-pose association beside the estimated one is `ssod compare`'s.
-            "association": {"evaluate_gt_poses": False},
-        },
+        # The ground-truth-pose association beside the estimated one is `ssod compare`'s job.
+        "perception": {"association": {"evaluate_gt_poses": False}},
     },
 )
 
