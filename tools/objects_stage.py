@@ -130,7 +130,7 @@ def object_map(run: Path, config: SsodConfig, progress: Progress | None = None) 
     source, poses = run_poses(run, seq, cfg.poses)
     write_config(run, config)
     raw, crops = cluster_points(seq, table, cluster, vectors, poses, cfg, progress)
-    shapes = {c: shape_of(views, cfg) for c, views in raw.items() if views}
+    shapes = {c: shape_of(list(views.values()), cfg) for c, views in raw.items() if views}
     groups, oversized = object_groups(shapes, raw, cfg)
     kept = sorted(c for group, _ in groups for c in group)
     objects, merged_label = [], np.where(np.isin(cluster, kept), cluster, -1)
@@ -169,17 +169,17 @@ def _object_sized(shape: Shape, cfg: ObjectMapConfig) -> bool:
 
 
 def object_groups(
-    shapes: dict[int, Shape], raw: dict[int, list[np.ndarray]], cfg: ObjectMapConfig
+    shapes: dict[int, Shape], raw: dict[int, dict[int, np.ndarray]], cfg: ObjectMapConfig
 ) -> tuple[list[tuple[list[int], Geometry]], list[int]]:
-    """The objects as (clusters, geometry) from each cluster's ``shapes`` and ``raw`` points,
-    and the clusters dropped as not object-sized.
+    """The objects as (clusters, geometry) from each cluster's ``shapes`` and ``raw`` points
+    ({frame: world points (n,3)} a cluster), and the clusters dropped as not object-sized.
 
     Furniture and walls leave before the merge: they are not objects of the map, and an object
     merged with one would not be object-sized. Clusters whose fused points are not object-sized
     stay the objects they were."""
     sized = {c: s[0] for c, s in shapes.items() if _object_sized(s, cfg)}
     # Counted before the vote: a cluster whose views agree on nothing is dropped, not absent.
-    enough = {c for c in shapes if sum(len(v) for v in raw.get(c, [])) >= cfg.min_points}
+    enough = {c for c in shapes if sum(len(v) for v in raw.get(c, {}).values()) >= cfg.min_points}
     oversized = sorted(enough - set(sized))
     kept = sorted(sized)
     out = []
@@ -188,11 +188,22 @@ def object_groups(
         if len(group) == 1:
             out.append((group, sized[group[0]]))
             continue
-        fused = shape_of([q for c in group for q in raw[c]], cfg)
+        fused = shape_of(views_of_group([raw[c] for c in group]), cfg)
         out += (
             [(group, fused[0])] if _object_sized(fused, cfg) else [([c], sized[c]) for c in group]
         )
     return out, oversized
+
+
+def views_of_group(views: list[dict[int, np.ndarray]]) -> list[np.ndarray]:
+    """One world-point array (n,3) a frame over clusters' {frame: points} ``views``: a frame
+    two merged clusters share is one view in the vote, not two, and the points both boxes hold
+    count once."""
+    frames: dict[int, list[np.ndarray]] = {}
+    for cluster_views in views:
+        for f, points in cluster_views.items():
+            frames.setdefault(f, []).append(points)
+    return [p[0] if len(p) == 1 else np.unique(np.concatenate(p), axis=0) for p in frames.values()]
 
 
 def shape_of(views_m: list[np.ndarray], cfg: ObjectMapConfig) -> Shape:
@@ -210,14 +221,14 @@ def _cleaning(cfg: ObjectMapConfig) -> dict:
 
 
 def cluster_points(seq: Sequence, table, cluster, vectors, poses, cfg, progress=None):
-    """({cluster: [world points (n,3) of its members in each frame holding any]}, {cluster: crop
+    """({cluster: {frame: world points (n,3) of its members there}}, {cluster: crop
     PNG bytes of its most typical member}) over one pass through the frames holding clustered
     proposals. A frame is one view however many of its proposals a cluster holds: the vote
     counts what separate views agree on, and overlapping boxes share their points."""
     import cv2
 
     clustered = np.flatnonzero(cluster >= 0)
-    raw: dict[int, list[np.ndarray]] = {int(c): [] for c in np.unique(cluster[clustered])}
+    raw: dict[int, dict[int, np.ndarray]] = {int(c): {} for c in np.unique(cluster[clustered])}
     typical = {}
     for c in raw:
         ids = np.flatnonzero(cluster == c)
@@ -241,7 +252,7 @@ def cluster_points(seq: Sequence, table, cluster, vectors, poses, cfg, progress=
         for c, parts in seen.items():
             pts = inside.points[np.unique(np.concatenate(parts))]
             if len(pts):
-                raw[c].append(transform_points(T, pts))
+                raw[c][int(frame.index)] = transform_points(T, pts)
     return raw, crops
 
 
