@@ -59,9 +59,7 @@ def test_a_cluster_whose_views_hold_different_things_is_no_object():
     rng = np.random.default_rng(2)
     # Ten views of ten shelf compartments side by side (each seen once) against ten views of
     # one can; the compartments' fused points are object-sized once trimmed to 0.5 m.
-    compartments = {
-        k: _box(rng, [0.05 * k, 0, 0], [0.05, 0.2, 0.2], 800, 1)[0] for k in range(10)
-    }
+    compartments = {k: _box(rng, [0.05 * k, 0, 0], [0.05, 0.2, 0.2], 800, 1)[0] for k in range(10)}
     can = _box(rng, [1, 1, 0], [0.07, 0.07, 0.12], 4000, 10)
     cfg = ObjectMapConfig()
     shapes = {6: shape_of(list(compartments.values()), cfg), 7: shape_of(list(can.values()), cfg)}
