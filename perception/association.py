@@ -364,8 +364,7 @@ def covisible_pairs(
         return np.zeros((0, 2), np.int64)
     poses = np.stack([views[i].T_world_cam for i in posed])
     later_of = _near_alike_later(poses, max_distance_m, max_angle_deg)
-    rng = np.random.default_rng(seed)
-    samples_of = {i: _sample_points(views[i], samples, rng) for i in posed}
+    samples_of = sampled_points(views, samples, seed)
     pairs = []
     for a, later in enumerate(later_of):
         kept = []
@@ -400,6 +399,18 @@ def _near_alike_later(poses: np.ndarray, max_distance_m: float, max_angle_deg: f
     a, b = a[order], b[order]
     starts = np.searchsorted(a, np.arange(len(poses) + 1))
     return [b[starts[i] : starts[i + 1]] for i in range(len(poses))]
+
+
+def sampled_points(views: Sequence[DepthView], count: int, seed: int = 0) -> dict[int, np.ndarray]:
+    """{frame: (<= count, 3) camera-frame points drawn from its valid depth} for each posed
+    view. Each frame draws from its own generator (``seed``, frame index): a frame's sample,
+    and so its overlaps, are the same whichever other frames have poses, so association from
+    estimated poses (a frame lost) and from ground truth are judged on the same points."""
+    return {
+        i: _sample_points(v, count, np.random.default_rng([seed, i]))
+        for i, v in enumerate(views)
+        if v.T_world_cam is not None
+    }
 
 
 def _sample_points(view: DepthView, count: int, rng: np.random.Generator) -> np.ndarray:

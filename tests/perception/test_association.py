@@ -12,6 +12,7 @@ from perception.association import (
     covisible_pairs,
     matched,
     projected_boxes,
+    sampled_points,
 )
 from tests.perception.scene import FLAT, flat_view, pose, render
 
@@ -104,6 +105,21 @@ def test_two_rendered_frames_recover_the_true_pairs(rule):
     instance_of = ids[0] + ids[1]
     found = sorted((instance_of[a], instance_of[b]) for a, b in zip(pairs.a, pairs.b))
     assert found == [(1, 1), (2, 2), (3, 3)]
+
+
+def test_a_frame_s_overlap_sample_does_not_depend_on_which_other_frames_are_posed():
+    poses = [pose(0.0, 0.0, 0.0), pose(0.2, 0.0, 5.0), pose(0.4, 0.3, -10.0)]
+    frames = [render(T, n)[0] for n, T in enumerate(poses)]
+    views = [DepthView.of(f.depth_m, f.intrinsics, f.T_world_cam, 80) for f in frames]
+    lost = [views[0], DepthView(views[1].depth_m, views[1].intrinsics, views[1].scale, None),
+            views[2]]  # fmt: skip
+    every, some = sampled_points(views, 50), sampled_points(lost, 50)
+    assert sorted(every) == [0, 1, 2] and sorted(some) == [0, 2]
+    np.testing.assert_array_equal(every[2], some[2])
+    assert len(every[2]) == 50 and not np.array_equal(every[0], every[2])
+    assert [p for p in covisible_pairs(views).tolist() if 1 not in p] == covisible_pairs(
+        lost
+    ).tolist()
 
 
 def test_frames_facing_away_are_not_paired():
