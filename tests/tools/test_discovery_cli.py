@@ -327,7 +327,7 @@ def test_a_run_without_poses_is_clustered_by_appearance_alone_with_a_warning(tmp
     assert proposal_places(tmp_path, unposed, None, off) is None  # no poses asked for
 
 
-def test_the_prototype_detector_holds_one_unit_mean_per_named_cluster(ssod, discovered, tmp_path):
+def test_the_prototype_detector_holds_one_unit_mean_per_named_instance(ssod, discovered, tmp_path):
     root, _, _ = discovered
     cfg = tmp_path / "proto.yaml"
     cfg.write_text(QUICK.replace("fewshot: {", "fewshot: {cluster_detector: prototypes, "))
@@ -338,7 +338,7 @@ def test_the_prototype_detector_holds_one_unit_mean_per_named_cluster(ssod, disc
     cluster = json.loads((tmp_path / "g2" / "metrics.json").read_text())["ssod_cluster"]
     assert cluster["detector"] == "prototypes" and 0.0 <= cluster["map50"] <= 1.0
     _, classifier, _ = load_detector(tmp_path / "g2" / "fewshot" / "detector_cluster.pt")
-    assert len(classifier.labels) == len(set(classifier.labels)) == cluster["named"]
+    assert len(classifier.labels) == len(set(classifier.labels)) <= cluster["named"]
     np.testing.assert_allclose(np.linalg.norm(classifier.vectors, axis=1), 1.0, rtol=1e-5)
     # Each prototype is the mean of its named cluster's members, as the oracle named them.
     config = load_config(cfg)
@@ -346,6 +346,8 @@ def test_the_prototype_detector_holds_one_unit_mean_per_named_cluster(ssod, disc
     table = ProposalTable.read(tmp_path / "g1" / "proposals.csv", len(seq))
     target = ssod_cluster(tmp_path / "g1", seq, table, None, config.fewshot)["target"]
     vectors = np.load(tmp_path / "g1" / "embeddings.npy")
+    # One prototype a named instance: two clusters the oracle gave one name share it.
+    assert sorted(classifier.labels.tolist()) == sorted(set(target[target > 0].tolist()))
     for vector, label in zip(classifier.vectors, classifier.labels):
         mean = vectors[target == label].mean(axis=0)
         np.testing.assert_allclose(vector, mean / np.linalg.norm(mean), rtol=1e-5, atol=1e-6)
