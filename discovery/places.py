@@ -32,13 +32,12 @@ def split_by_place(labels: np.ndarray, centres_m: np.ndarray, radius_m: float) -
     pieces = 0
     for c in np.unique(labels[labels >= 0]):
         ids = np.flatnonzero((labels == c) & placed)
-        component = (
-            DBSCAN(eps=radius_m, min_samples=1).fit(centres_m[ids]).labels_
-            if len(ids)
-            else np.zeros(0, np.int64)
-        )
-        largest = int(np.bincount(component).argmax()) if len(ids) else 0
-        out[(labels == c) & ~placed] = pieces + largest
+        if not len(ids):  # appearance is all there is to go by
+            out[labels == c] = pieces
+            pieces += 1
+            continue
+        component = DBSCAN(eps=radius_m, min_samples=1).fit(centres_m[ids]).labels_
+        out[(labels == c) & ~placed] = pieces + int(np.bincount(component).argmax())
         out[ids] = pieces + component
-        pieces += int(component.max()) + 1 if len(ids) else 1
+        pieces += int(component.max()) + 1
     return out
