@@ -23,11 +23,14 @@ from tools.config import (
     BENCH_PRESET,
     BENCH_QUICK_PRESET,
     DEMO_PRESET,
+    SHORT_TRAINING,
     SsodConfig,
     commented_yaml,
     load_config,
     with_overrides,
 )
+
+_SHORT_STEPS = SHORT_TRAINING["perception"]["embedding"]["steps"]  # --quick's, in its help
 
 if TYPE_CHECKING:  # the commands import these themselves, so `ssod --help` stays quick
     from tools.seqinfo import SequenceInfo
@@ -768,7 +771,8 @@ def bench_command(
         bool,
         typer.Option(
             "--quick",
-            help="The first house only, bench.quick_frames a scan, 400 training steps, no tour.",
+            help=f"The first house only, bench.quick_frames a scan, {_SHORT_STEPS} training"
+            " steps, no tour.",
         ),
     ] = False,
 ) -> None:
