@@ -28,6 +28,7 @@ from pathlib import Path
 import numpy as np
 
 from mapping import imageio
+from mapping.errors import InputError
 from mapping.readers import open_sequence
 from mapping.trajectory import evaluate
 from tools.config import SsodConfig
@@ -199,6 +200,22 @@ def run_bench(config: SsodConfig, quick: bool = False, progress=None) -> dict:
     out.parent.mkdir(parents=True, exist_ok=True)
     imageio.atomic_write_text(out, _json(results))
     imageio.atomic_write_text(out.with_name(RESULTS_MD), results_markdown(results))
+    return results
+
+
+def read_results(path: Path) -> dict:
+    """An earlier run's ``results.json``, or an ``InputError`` naming the file."""
+    import json
+
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(path, "no bench results here: `ssod bench` writes them")
+    try:
+        results = json.loads(path.read_text(encoding="utf-8"))
+    except (ValueError, UnicodeDecodeError) as err:
+        raise InputError(path, f"not JSON ({err})") from None
+    if not isinstance(results, dict) or not isinstance(results.get("worlds"), list):
+        raise InputError(path, "not a results file of ssod bench (no 'worlds' list)")
     return results
 
 

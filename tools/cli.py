@@ -775,16 +775,38 @@ def bench_command(
             " steps, no tour.",
         ),
     ] = False,
+    readme: Annotated[
+        Path | None,
+        typer.Option(
+            "--readme",
+            help="Write the run's headline table into this Markdown file, between its two"
+            " `ssod bench --readme` markers.",
+        ),
+    ] = None,
+    from_results: Annotated[
+        bool,
+        typer.Option(
+            "--from-results",
+            help="Run nothing: take the figures from the results file (--out) as they are.",
+        ),
+    ] = False,
 ) -> None:
     """Run the benchmark suite (three houses, each through `ssod run`, the baselines and a
     robot tour); results.json and RESULTS.md (tables by stage) are written."""
-    from tools.bench import run_bench
+    from tools.bench import read_results, run_bench
 
     preset = BENCH_QUICK_PRESET if quick else BENCH_PRESET
     config = with_overrides(load_config(State.config_path, preset), "bench",
                             out=str(out) if out else None,
                             **{"quick_frames" if quick else "frames": frames})  # fmt: skip
-    results = _run_stage(run_bench, config, quick=quick)
+    if from_results:
+        results = read_results(Path(config.bench.out))
+    else:
+        results = _run_stage(run_bench, config, quick=quick)
+    if readme is not None:
+        _write_headline(readme, results)
+    if from_results:
+        return
     suite = results["worlds"][-1]
     minutes = suite.get("suite_minutes", suite.get("suite_minutes_quick"))
     console.print(f"bench took {minutes:.1f} min; results: {escape(str(config.bench.out))} "
@@ -792,6 +814,16 @@ def bench_command(
     missed = [k for k, v in results["summary"].items() if v["met"] is False]
     if missed:
         console.print(f"[red]targets missed:[/] {escape(', '.join(missed))}")
+
+
+def _write_headline(readme: Path, results: dict) -> None:
+    from mapping.imageio import atomic_write_text
+    from tools.headline import headline_table, with_headline
+
+    if not readme.is_file():
+        raise InputError(readme, "no such Markdown file to write the headline table into")
+    atomic_write_text(readme, with_headline(readme, headline_table(results)))
+    console.print(f"headline table written into {escape(str(readme))}")
 
 
 def _figure(value: object) -> str:

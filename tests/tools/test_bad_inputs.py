@@ -101,6 +101,18 @@ def _run_of(tmp: Path) -> list:
     return ["propose", tmp / "in" / "run"]
 
 
+def _headline(results: str, readme: str) -> Callable[[Path], list]:
+    def build(tmp: Path) -> list:
+        (tmp / "in").mkdir(parents=True)
+        (tmp / "in" / "results.json").write_text(results)
+        (tmp / "in" / "README.md").write_text(readme)
+        return ["bench", "--from-results", "--out", tmp / "in" / "results.json",
+                "--readme", tmp / "in" / "README.md"]  # fmt: skip
+
+    return build
+
+
+RESULTS = '{"worlds": [{"seed": 9001, "association_gt_precision": 0.9}, {"seed": "all"}]}'
 GT = [(0.1 * k, pose(0.1 * k, (0.05 * k, 0, 0))) for k in range(4)]
 RIGID = [(f"{avd_name(k)}.jpg", np.eye(3), np.zeros(3)) for k in range(3)]
 
@@ -209,6 +221,10 @@ CATALOGUE = [
     Row("batch manifest: a home's scan that does not exist",
         _manifest("homes:\n  - {name: a, train: scan, test: none}\n"), "none",
         "does not exist"),
+    Row("bench results that are not ssod bench's", _headline("[1, 2]", "# r\n"), "results.json",
+        "not a results file of ssod bench"),
+    Row("a README without the headline table's markers", _headline(RESULTS, "# r\n"),
+        "README.md", "no headline table's markers"),
 ]  # fmt: skip
 
 

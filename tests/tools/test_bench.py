@@ -145,3 +145,65 @@ def test_reading_peaks_grow_only_for_a_reader_that_keeps_its_frames(tiny_world, 
     monkeypatch.setattr(Sequence, "frame", lambda self, i: kept.append(frame(self, i)) or kept[-1])
     _, _, half, full = read_fps(scene, "auto")
     assert full > 1.6 * half  # 30 frames held against 15
+
+
+def test_the_headline_table_shows_each_house_the_mean_and_the_target():
+    from tools.headline import headline_table
+
+    results = {
+        "worlds": [
+            {"seed": 1, "association_gt_precision": 0.9, "grid_lost_frames": 1,
+             "grid_lost_frames_scan2": 2},
+            {"seed": 2, "association_gt_precision": 0.96, "grid_lost_frames": 4,
+             "grid_lost_frames_scan2": None},
+            {"seed": "all", "suite_minutes": 30.0},
+        ]
+    }  # fmt: skip
+    lines = headline_table(results).splitlines()
+    assert lines[0] == "| figure | house 1 | house 2 | mean | target |"
+    assert "| association, GT poses: precision | 0.900 | 0.960 | 0.930 | ≥ 0.95 |" in lines
+    lost = "| grid scan frames without a pose (scan 1; scan 2) | 1 / 2 | 4 / - | 2.5 / 2.0 |  |"
+    assert lost in lines
+    assert len(lines) == 4  # rows no house has a figure for are left out
+
+
+def test_with_headline_replaces_only_the_marked_table(tmp_path):
+    from mapping.errors import InputError
+    from tools.headline import HEADLINE_END, HEADLINE_START, with_headline
+
+    readme = tmp_path / "README.md"
+    readme.write_text(f"# a\n\n{HEADLINE_START}\n| old |\n{HEADLINE_END}\n\nafter\n")
+    assert with_headline(readme, "| new |") == (
+        f"# a\n\n{HEADLINE_START}\n| new |\n{HEADLINE_END}\n\nafter\n"
+    )
+    readme.write_text(f"`{HEADLINE_START}` quoted in a sentence\n{HEADLINE_END}\n")
+    with pytest.raises(InputError, match="no headline table's markers"):
+        with_headline(readme, "| new |")
+
+
+def test_the_readme_headline_table_is_the_bench_results_file():
+    """The README's table is ``ssod bench --readme``'s output for ``bench/results.json``: a
+    bench run whose README was not regenerated fails here."""
+    from pathlib import Path
+
+    from tools.headline import headline_table, with_headline
+
+    root = Path(__file__).parents[2]
+    results = json.loads((root / "bench" / "results.json").read_text())
+    readme = root / "README.md"
+    assert with_headline(readme, headline_table(results)) == readme.read_text(), (
+        "run `ssod bench --from-results --readme README.md`"
+    )
+
+
+def test_ssod_bench_from_results_writes_the_table_and_runs_nothing(ssod, tmp_path):
+    from tools.headline import HEADLINE_END, HEADLINE_START
+
+    results = tmp_path / "results.json"
+    results.write_text(json.dumps({"worlds": [{"seed": 7, "discovery_recall": 0.8}]}))
+    readme = tmp_path / "README.md"
+    readme.write_text(f"{HEADLINE_START}\n{HEADLINE_END}\n")
+    code, out, err = ssod("bench", "--from-results", "--out", results, "--readme", readme)
+    assert code == 0, err
+    assert "| discovery recall (same) | 0.80 | ≥ 0.75 |" in readme.read_text()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["README.md", "results.json"]

@@ -1,0 +1,139 @@
+"""The README's headline table of a bench run: one row a figure, one column a house and their mean.
+
+``ssod bench --readme FILE`` writes it between ``HEADLINE_START`` and ``HEADLINE_END`` in FILE,
+so the README's figures are the results file's, never a hand copy of them.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+from mapping.errors import InputError
+from tools.bench import TARGETS, mean_of
+
+HEADLINE_START = "<!-- ssod bench --readme: the headline table starts here -->"
+HEADLINE_END = "<!-- ssod bench --readme: the headline table ends here -->"
+_SYMBOL = {">=": "≥", ">": ">", "<=": "≤"}
+
+
+@dataclass(frozen=True)
+class Row:
+    """One line of the table: ``keys`` the house figures shown (several joined by ``joint``),
+    ``digits`` decimals of a house's value and ``mean_digits`` of the mean's (counts are whole
+    in a house and fractional on average)."""
+
+    label: str
+    keys: tuple[str, ...]
+    digits: int = 3
+    mean_digits: int | None = None
+    joint: str = " / "
+
+
+def _rows() -> tuple[Row, ...]:
+    def r(label, *keys, digits=3, mean_digits=None, joint=" / "):
+        return Row(label, keys, digits, mean_digits, joint)
+
+    return (
+        r("grid scan ATE, % of the scanned extent (scan 1, estimated)", "grid_ate_pct_extent",
+          digits=2),
+        r("grid scan frames without a pose (scan 1; scan 2)", "grid_lost_frames",
+          "grid_lost_frames_scan2", digits=0, mean_digits=1),
+        r("proposals: recall at IoU 0.5", "proposals_recall_iou50", digits=2),
+        r("association, GT poses: precision", "association_gt_precision"),
+        r("association, GT poses: recall", "association_gt_recall"),
+        r("association, estimated poses: F1", "association_estimated_f1"),
+        r("F1 gap, GT − estimated poses", "association_f1_gap_estimated"),
+        r("paper's rule (IoU > 0.1), GT poses: precision", "association_paper_gt_precision"),
+        r("paper's rule (IoU > 0.1), GT poses: recall", "association_paper_gt_recall"),
+        r("improved precision − paper's best at ≥ its recall",
+          "association_precision_gain_vs_paper"),
+        r("retrieval R@1 (scan 2 → scan 1), trained", "embedding_retrieval_r1", digits=2),
+        r("retrieval R@1, untrained network", "embedding_retrieval_r1_untrained", digits=2),
+        r("retrieval R@1, trained / untrained", "embedding_r1_vs_untrained", digits=2),
+        r("discovery precision (instances with ≥ 8 proposals)", "discovery_precision",
+          digits=2),
+        r("discovery recall (same)", "discovery_recall", digits=2),
+        r("discovery precision, every instance (the paper's average)",
+          "discovery_precision_all_instances", digits=2),
+        r("discovery recall, every instance", "discovery_recall_all_instances", digits=2),
+        r("discovery precision / recall, scan 2", "discovery_precision_scan2",
+          "discovery_recall_scan2", digits=2),
+        *(r(f"SSOD-Dist mAP@0.5 k = {k}", f"ssod_dist_map50_k{k}") for k in (1, 3, 5, 10)),
+        r("SSOD-Dist, least rise from one k to the next", "ssod_dist_rises_with_k"),
+        r("supervised baseline (same network, labels) k = 1", "supervised_map50_k1"),
+        r("untrained nearest neighbour k = 1", "untrained_map50_k1"),
+        r("untrained nearest neighbour k = 5", "untrained_map50_k5"),
+        r("SSOD-Dist k = 1 / supervised k = 1", "ssod_dist_k1_vs_supervised", digits=2),
+        r("SSOD-Cluster mAP@0.5 (oracle names)", "ssod_cluster_map50"),
+        r("SSOD-Cluster − SSOD-Dist k = 5", "ssod_cluster_minus_dist_k5"),
+        r("SSOD-Cluster labels spent", "ssod_cluster_labels_spent", digits=0, mean_digits=1),
+        r("instances scored (annotated in both scans); of those discoverable (≥ 8 proposals"
+          " in scan 1)", "ssod_evaluated_instances", "ssod_cluster_discoverable", digits=0,
+          mean_digits=1, joint="; "),
+        r("SSOD-Cluster mAP@0.5, discoverable instances", "ssod_cluster_map50_discoverable"),
+        r("SSOD-Dist k = 5, discoverable instances", "ssod_dist_map50_k5_discoverable"),
+        r("objects (scan 1, estimated poses)", "objects_count", digits=0, mean_digits=1),
+        r("share of instances seen in ≥ 8 frames found", "objects_found_share", digits=2),
+        r("object centroid error, median m, estimated poses",
+          "objects_centroid_err_m_median_est"),
+        r("object centroid error, median m, GT poses", "objects_centroid_err_m_median_gt"),
+        r("moved: precision", "moved_precision", digits=2),
+        r("moved: recall", "moved_recall", digits=2),
+        r("moved: instances judged", "moved_judged", digits=0, mean_digits=1),
+        r("`ssod run`, both scans, every stage: wall s", "pipeline_seconds", digits=0),
+        r("proposals, frames/s (geometric, 640×480), alone", "proposals_fps_alone", digits=1),
+        r("proposals, frames/s, in `ssod run` (the test scan's chain beside it)",
+          "proposals_fps", digits=1),
+        r("association, frame pairs/s (the run's proposals)", "association_frame_pairs_per_s",
+          digits=0),
+        r("association, frame pairs/s at 50 boxes a frame", "association_frame_pairs_per_s_50",
+          digits=0),
+        r("training steps/s (2 cores)", "embedding_steps_per_s", digits=2),
+    )  # fmt: skip
+
+
+ROWS = _rows()
+
+
+def headline_table(results: dict) -> str:
+    """The table (Markdown, no trailing newline) of ``results`` (``bench/results.json``'s
+    content): the houses' columns, their mean where there are several, and each row's target
+    (``bench.TARGETS``, where it has one)."""
+    houses = [w for w in results["worlds"] if w["seed"] != "all"]
+    several = len(houses) > 1
+    head = ["figure", *(f"house {w['seed']}" for w in houses), *(["mean"] if several else [])]
+    lines = ["| " + " | ".join([*head, "target"]) + " |", "|" + " --- |" * (len(head) + 1)]
+    for row in ROWS:
+        if not any(w.get(k) is not None for w in houses for k in row.keys):
+            continue
+        cells = [_joined(row, [w.get(k) for k in row.keys], row.digits) for w in houses]
+        if several:
+            means = [mean_of(w.get(k) for w in houses) for k in row.keys]
+            cells.append(_joined(row, means, row.digits if row.mean_digits is None
+                                 else row.mean_digits))  # fmt: skip
+        lines.append("| " + " | ".join([row.label, *cells, _target(row)]) + " |")
+    return "\n".join(lines)
+
+
+def _joined(row: Row, values: list, digits: int) -> str:
+    return row.joint.join("-" if v is None else f"{v:.{digits}f}" for v in values)
+
+
+def _target(row: Row) -> str:
+    rule = TARGETS.get(row.keys[0]) if len(row.keys) == 1 else None
+    return "" if rule is None else f"{_SYMBOL[rule[0]]} {rule[1]:.3g}"
+
+
+def with_headline(readme: Path, table: str) -> str:
+    """``readme``'s text with ``table`` between its two markers, each a line of its own; an
+    ``InputError`` naming the file unless each comes once, the start before the end."""
+    lines = Path(readme).read_text(encoding="utf-8").splitlines(keepends=True)
+    marks = [[n for n, line in enumerate(lines) if line.strip() == m]
+             for m in (HEADLINE_START, HEADLINE_END)]  # fmt: skip
+    if [len(m) for m in marks] != [1, 1] or marks[0][0] > marks[1][0]:
+        marks = f"{HEADLINE_START!r} and {HEADLINE_END!r}"
+        where = "on lines of their own where the table goes"
+        raise InputError(readme, f"no headline table's markers: put {marks} {where}")
+    start, end = marks[0][0], marks[1][0]
+    return "".join(lines[: start + 1]) + table + "\n" + "".join(lines[end:])
