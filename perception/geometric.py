@@ -127,7 +127,8 @@ class GeometricProposals:
             if len(inliers) < least:
                 break
             chosen = remaining[inliers]
-            if minor_extent_m(cloud[chosen]) >= self.plane_min_extent_m:
+            piece = chosen[largest_piece(flat[chosen], (h, w))]
+            if minor_extent_m(cloud[piece]) >= self.plane_min_extent_m:
                 mask[flat[chosen]] = True
             remaining = np.delete(remaining, inliers)
         return mask.reshape(h, w)
@@ -161,6 +162,21 @@ class GeometricProposals:
         best = np.lexsort((rms, -counts))[0]
         distance = np.abs(np.einsum("ij,j->i", points, normals[best]) + offsets[best])
         return np.flatnonzero(distance < self.plane_distance_m)
+
+
+def largest_piece(pixels: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
+    """Ids into ``pixels`` (flat indices of an HxW image) of their largest 8-connected piece.
+
+    A plane is large when one piece of it is: a plane through the scene picks up, within its
+    band, slices of many objects (a bottle's shoulder, a box's foot, a can's front) whose
+    spread alone passes for a wall's."""
+    image = np.zeros(shape[0] * shape[1], np.uint8)
+    image[pixels] = 1
+    count, labels = cv2.connectedComponents(image.reshape(shape), connectivity=8)
+    of_pixel = labels.ravel()[pixels]
+    if count <= 2:
+        return np.arange(len(pixels))
+    return np.flatnonzero(of_pixel == np.argmax(np.bincount(of_pixel)))
 
 
 def minor_extent_m(points: np.ndarray) -> float:

@@ -298,7 +298,10 @@ class GeometricConfig(Section):
         0.04, gt=0, le=1, description="Least share of the depth points a removed plane holds."
     )
     plane_min_extent_m: float = Field(
-        0.5, ge=0, description="A plane is structure (removed) when both its extents exceed this."
+        0.5,
+        ge=0,
+        description="A plane is structure (removed) when both extents of the largest connected"
+        " piece of its inliers exceed this.",
     )
     max_planes: int = Field(6, ge=0, description="Planes tried per frame.")
     ransac_iterations: int = Field(60, ge=1, description="RANSAC iterations per plane.")

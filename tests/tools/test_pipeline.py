@@ -13,7 +13,7 @@ import pytest
 
 from tests.tools.conftest import QUICK, run_files
 from tools.pipeline import STAGES_JSON, stage_names
-from tools.report import report_metrics
+from tools.report import report_metrics, shown
 from tools.runs import lookup
 
 
@@ -87,7 +87,8 @@ def _held_to_its_files(folder: Path) -> tuple[list[str], list[tuple[str, str, st
     cells = re.findall(r"data-metric='(\w+)/([\w.]+)'>([^<]*)<", page)
     for scope, dotted, text in cells:
         value = lookup(scopes[scope], dotted)
-        assert value is not None and float(text) == pytest.approx(value, abs=5e-4), dotted
+        # Exactly as the page writes its value (0.0875, 0.08749... in binary, is shown 0.087).
+        assert value is not None and text == shown(value), dotted
     return images, cells
 
 
