@@ -23,6 +23,8 @@ from mapping.geometry import backproject, min_box_size_px
 from perception.proposals import Proposals, finished
 
 CreaseKind = Literal["any", "concave"]  # what a crease cut takes: any turn, or concave ones only
+# What a plane's extent is measured on: all its inliers, or their largest connected piece.
+PlaneExtentOf = Literal["inliers", "largest_piece"]
 
 
 class GeometricProposals:
@@ -38,6 +40,7 @@ class GeometricProposals:
         plane_distance_m: float = 0.02,
         plane_min_share: float = 0.04,
         plane_min_extent_m: float = 0.5,
+        plane_extent_of: PlaneExtentOf = "inliers",
         max_planes: int = 6,
         ransac_iterations: int = 60,
         ransac_points: int = 4000,
@@ -55,6 +58,11 @@ class GeometricProposals:
         self.plane_distance_m = plane_distance_m
         self.plane_min_share = plane_min_share
         self.plane_min_extent_m = plane_min_extent_m
+        if plane_extent_of not in get_args(PlaneExtentOf):
+            raise ValueError(
+                f"plane_extent_of must be one of {get_args(PlaneExtentOf)}, not {plane_extent_of!r}"
+            )
+        self.plane_extent_of = plane_extent_of
         self.max_planes = max_planes
         self.ransac_iterations = ransac_iterations
         self.ransac_points = ransac_points
@@ -127,8 +135,11 @@ class GeometricProposals:
             if len(inliers) < least:
                 break
             chosen = remaining[inliers]
-            piece = chosen[largest_piece(flat[chosen], (h, w))]
-            if minor_extent_m(cloud[piece]) >= self.plane_min_extent_m:
+            if self.plane_extent_of == "largest_piece":
+                chosen_piece = chosen[largest_piece(flat[chosen], (h, w))]
+            else:
+                chosen_piece = chosen
+            if minor_extent_m(cloud[chosen_piece]) >= self.plane_min_extent_m:
                 mask[flat[chosen]] = True
             remaining = np.delete(remaining, inliers)
         return mask.reshape(h, w)

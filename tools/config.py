@@ -14,7 +14,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_valida
 
 from mapping.camera import MODELS
 from mapping.errors import InputError
-from perception.geometric import CreaseKind
+from perception.geometric import CreaseKind, PlaneExtentOf
 from perception.sampler import Negatives
 
 
@@ -300,8 +300,13 @@ class GeometricConfig(Section):
     plane_min_extent_m: float = Field(
         0.5,
         ge=0,
-        description="A plane is structure (removed) when both extents of the largest connected"
-        " piece of its inliers exceed this.",
+        description="A plane is structure (removed) when both its extents exceed this.",
+    )
+    plane_extent_of: PlaneExtentOf = Field(
+        "inliers",
+        description="What a plane's extents are measured on: all its inliers, or the largest"
+        " 8-connected piece of them (a plane through a shelf's row of objects then keeps their"
+        " slices: proposal recall up, discovery down on the benchmark's houses; README).",
     )
     max_planes: int = Field(6, ge=0, description="Planes tried per frame.")
     ransac_iterations: int = Field(60, ge=1, description="RANSAC iterations per plane.")

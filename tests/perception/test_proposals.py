@@ -144,20 +144,23 @@ def test_structure_is_the_floor_and_wall():
     assert structure[valid & ~on_object].mean() > 0.99
 
 
-def test_a_plane_is_structure_only_where_one_piece_of_it_is_large():
-    # Twelve 6x6 px patches (about 7 cm each at 2 m) on one plane spread over 1.5 x 1 m: the
-    # slice a plane through a shelf's objects cuts, which no wall lies under, stays; the same
-    # plane seen whole is a wall.
+@pytest.mark.parametrize("extent_of", ["inliers", "largest_piece"])
+def test_a_plane_is_structure_by_its_extent_or_its_largest_piece(extent_of):
+    # Twelve 6x6 px patches (about 7 cm each at 2 m) on one plane spread over 1.5 x 1 m, the
+    # slices a plane through a shelf's objects cuts: structure by their spread, kept by their
+    # largest piece; the same plane seen whole is a wall either way.
     K = np.array([[160.0, 0, 79.5], [0, 160.0, 59.5], [0, 0, 1]])
     patches = np.zeros((120, 160), np.float32)
     for top in (10, 50, 90):
         for left in (10, 55, 100, 145):
             patches[top : top + 6, left : left + 6] = 2.0
     whole = np.full((120, 160), 2.0, np.float32)
-    source = GeometricProposals(width=160)
-    for depth, taken in ((patches, False), (whole, True)):
+    source = GeometricProposals(width=160, plane_extent_of=extent_of)
+    for depth, taken in ((patches, extent_of == "inliers"), (whole, True)):
         structure = source.structure(backproject(depth, K), depth > 0)
         assert structure[depth > 0].all() == taken and structure[depth > 0].any() == taken
+    with pytest.raises(ValueError, match="plane_extent_of"):
+        GeometricProposals(plane_extent_of="pieces")
 
 
 def test_a_plane_scored_on_a_sample_takes_its_inliers_from_every_point():
