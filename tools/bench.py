@@ -216,6 +216,9 @@ def read_results(path: Path) -> dict:
         raise InputError(path, f"not JSON ({err})") from None
     if not isinstance(results, dict) or not isinstance(results.get("worlds"), list):
         raise InputError(path, "not a results file of ssod bench (no 'worlds' list)")
+    worlds = results["worlds"]
+    if not worlds or not all(isinstance(w, dict) and "seed" in w for w in worlds):
+        raise InputError(path, "not a results file of ssod bench (a world without its seed)")
     return results
 
 

@@ -300,7 +300,7 @@ class GeometricConfig(Section):
     plane_min_extent_m: float = Field(
         0.5,
         ge=0,
-        description="A plane is structure (removed) when both its extents exceed this.",
+        description="A plane is structure (removed) when both its extents reach this.",
     )
     plane_extent_of: PlaneExtentOf = Field(
         "inliers",

@@ -105,7 +105,7 @@ def headline_table(results: dict) -> str:
     head = ["figure", *(f"house {w['seed']}" for w in houses), *(["mean"] if several else [])]
     lines = ["| " + " | ".join([*head, "target"]) + " |", "|" + " --- |" * (len(head) + 1)]
     for row in ROWS:
-        if not any(w.get(k) is not None for w in houses for k in row.keys):
+        if not any(_number(w.get(k)) for w in houses for k in row.keys):
             continue
         cells = [_joined(row, [w.get(k) for k in row.keys], row.digits) for w in houses]
         if several:
@@ -117,23 +117,36 @@ def headline_table(results: dict) -> str:
 
 
 def _joined(row: Row, values: list, digits: int) -> str:
-    return row.joint.join("-" if v is None else f"{v:.{digits}f}" for v in values)
+    return row.joint.join(f"{v:.{digits}f}" if _number(v) else "-" for v in values)
+
+
+def _number(value) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool)
 
 
 def _target(row: Row) -> str:
     rule = TARGETS.get(row.keys[0]) if len(row.keys) == 1 else None
-    return "" if rule is None else f"{_SYMBOL[rule[0]]} {rule[1]:.3g}"
+    return "" if rule is None else f"{_SYMBOL[rule[0]]} {rule[1]:.4g}"
+
+
+def headline_bounds(readme: Path) -> tuple[list[str], int, int]:
+    """(``readme``'s lines, the start marker's line, the end marker's line); an ``InputError``
+    naming the file unless each marker is a line of its own, once, the start first."""
+    try:
+        lines = Path(readme).read_text(encoding="utf-8").splitlines(keepends=True)
+    except UnicodeDecodeError as err:
+        raise InputError(readme, f"not UTF-8 text ({err.reason} at byte {err.start})") from None
+    found = [[n for n, line in enumerate(lines) if line.strip() == m]
+             for m in (HEADLINE_START, HEADLINE_END)]  # fmt: skip
+    if [len(f) for f in found] != [1, 1] or found[0][0] > found[1][0]:
+        counts = f"{len(found[0])} start and {len(found[1])} end lines"
+        both = f"{HEADLINE_START!r} and {HEADLINE_END!r}"
+        raise InputError(readme, f"no headline table's markers ({counts}, or the end first):"
+                         f" put {both} on lines of their own where the table goes")  # fmt: skip
+    return lines, found[0][0], found[1][0]
 
 
 def with_headline(readme: Path, table: str) -> str:
-    """``readme``'s text with ``table`` between its two markers, each a line of its own; an
-    ``InputError`` naming the file unless each comes once, the start before the end."""
-    lines = Path(readme).read_text(encoding="utf-8").splitlines(keepends=True)
-    marks = [[n for n, line in enumerate(lines) if line.strip() == m]
-             for m in (HEADLINE_START, HEADLINE_END)]  # fmt: skip
-    if [len(m) for m in marks] != [1, 1] or marks[0][0] > marks[1][0]:
-        marks = f"{HEADLINE_START!r} and {HEADLINE_END!r}"
-        where = "on lines of their own where the table goes"
-        raise InputError(readme, f"no headline table's markers: put {marks} {where}")
-    start, end = marks[0][0], marks[1][0]
+    """``readme``'s text with ``table`` between its two markers (``headline_bounds``)."""
+    lines, start, end = headline_bounds(readme)
     return "".join(lines[: start + 1]) + table + "\n" + "".join(lines[end:])

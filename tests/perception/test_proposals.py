@@ -155,8 +155,10 @@ def test_a_plane_is_structure_by_its_extent_or_its_largest_piece(extent_of):
         for left in (10, 55, 100, 145):
             patches[top : top + 6, left : left + 6] = 2.0
     whole = np.full((120, 160), 2.0, np.float32)
+    wall = patches.copy()  # a 0.9 x 0.75 m piece of the plane among the patches
+    wall[40:100, 30:102] = 2.0
     source = GeometricProposals(width=160, plane_extent_of=extent_of)
-    for depth, taken in ((patches, extent_of == "inliers"), (whole, True)):
+    for depth, taken in ((patches, extent_of == "inliers"), (whole, True), (wall, True)):
         structure = source.structure(backproject(depth, K), depth > 0)
         assert structure[depth > 0].all() == taken and structure[depth > 0].any() == taken
     with pytest.raises(ValueError, match="plane_extent_of"):

@@ -25,6 +25,7 @@ from tests.mapping.builders import (
     write_lines,
     write_tum,
 )
+from tools.headline import HEADLINE_END, HEADLINE_START
 
 
 @dataclass(frozen=True)
@@ -113,6 +114,7 @@ def _headline(results: str, readme: str) -> Callable[[Path], list]:
 
 
 RESULTS = '{"worlds": [{"seed": 9001, "association_gt_precision": 0.9}, {"seed": "all"}]}'
+MARKED = f"# r\n{HEADLINE_START}\n{HEADLINE_END}\n"
 GT = [(0.1 * k, pose(0.1 * k, (0.05 * k, 0, 0))) for k in range(4)]
 RIGID = [(f"{avd_name(k)}.jpg", np.eye(3), np.zeros(3)) for k in range(3)]
 
@@ -221,9 +223,12 @@ CATALOGUE = [
     Row("batch manifest: a home's scan that does not exist",
         _manifest("homes:\n  - {name: a, train: scan, test: none}\n"), "none",
         "does not exist"),
-    Row("bench results that are not ssod bench's", _headline("[1, 2]", "# r\n"), "results.json",
+    Row("bench results that are not ssod bench's", _headline("[1, 2]", MARKED), "results.json",
         "not a results file of ssod bench"),
-    Row("a README without the headline table's markers", _headline(RESULTS, "# r\n"),
+    Row("bench results with a world that has no seed", _headline('{"worlds": [{}]}', MARKED),
+        "results.json", "a world without its seed"),
+    Row("a README without the headline table's markers (checked before a bench run starts)",
+        _headline(RESULTS, "# r\n"),
         "README.md", "no headline table's markers"),
 ]  # fmt: skip
 

@@ -165,6 +165,10 @@ def test_the_headline_table_shows_each_house_the_mean_and_the_target():
     lost = "| grid scan frames without a pose (scan 1; scan 2) | 1 / 2 | 4 / - | 2.5 / 2.0 |  |"
     assert lost in lines
     assert len(lines) == 4  # rows no house has a figure for are left out
+    results["worlds"][0]["association_gt_precision"] = "n/a"  # not a number: not shown
+    assert "| association, GT poses: precision | - | 0.960 | 0.960 | ≥ 0.95 |" in (
+        headline_table(results).splitlines()
+    )
 
 
 def test_with_headline_replaces_only_the_marked_table(tmp_path):
@@ -207,3 +211,17 @@ def test_ssod_bench_from_results_writes_the_table_and_runs_nothing(ssod, tmp_pat
     assert code == 0, err
     assert "| discovery recall (same) | 0.80 | ≥ 0.75 |" in readme.read_text()
     assert sorted(p.name for p in tmp_path.iterdir()) == ["README.md", "results.json"]
+
+
+def test_ssod_bench_refuses_a_readme_without_markers_before_it_runs(ssod, tmp_path, monkeypatch):
+    def never(*args, **kwargs):
+        raise AssertionError("the suite ran before the README was checked")
+
+    monkeypatch.setattr(bench, "run_bench", never)
+    readme = tmp_path / "README.md"
+    readme.write_text("# no markers\n")
+    code, _, err = ssod("bench", "--out", tmp_path / "results.json", "--readme", readme)
+    assert code == 2 and "no headline table's markers" in err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["README.md"]
+    code, _, err = ssod("bench", "--from-results", "--out", tmp_path / "results.json")
+    assert code == 2 and "--readme" in err

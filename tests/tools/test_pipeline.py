@@ -87,8 +87,10 @@ def _held_to_its_files(folder: Path) -> tuple[list[str], list[tuple[str, str, st
     cells = re.findall(r"data-metric='(\w+)/([\w.]+)'>([^<]*)<", page)
     for scope, dotted, text in cells:
         value = lookup(scopes[scope], dotted)
-        # Exactly as the page writes its value (0.0875, 0.08749... in binary, is shown 0.087).
+        # Exactly as the page writes its value (0.0875, 0.08749... in binary, is shown 0.087),
+        # and that is the value to its third decimal.
         assert value is not None and text == shown(value), dotted
+        assert float(text) == pytest.approx(value, abs=5e-4 + 1e-9), dotted
     return images, cells
 
 
