@@ -562,7 +562,7 @@ def results_markdown(results: dict) -> str:
     their mean, each with its target and whether every house met it; the suite's own figures
     last."""
     worlds = results["worlds"]
-    houses = [w for w in worlds if w["seed"] != "all"]
+    houses, head = house_columns(worlds)
     suite = [w for w in worlds if w["seed"] == "all"]
     lines = [
         "# ssod benchmark results",
@@ -573,8 +573,6 @@ def results_markdown(results: dict) -> str:
         "",
         f"Form: {results.get('form', 'full')}. Machine: {results.get('machine', {})}",
     ]
-    head = ["figure", *[f"house {w['seed']}" for w in houses]]
-    head += ["mean"] if len(houses) > 1 else []
     scalar, shown = _scalar_keys(houses), set()
     for title, prefixes in SECTIONS:
         keys = [k for k in scalar if k.startswith(prefixes) and k not in shown]
@@ -584,6 +582,14 @@ def results_markdown(results: dict) -> str:
     if suite:
         lines += _table("The suite", ["figure", "value"], _scalar_keys(suite), suite, False)
     return "\n".join(lines) + "\n"
+
+
+def house_columns(worlds: list[dict]) -> tuple[list[dict], list[str]]:
+    """(the houses among a results file's ``worlds``, the table head: the figure's column, one
+    a house, and their mean where there are several)."""
+    houses = [w for w in worlds if w["seed"] != "all"]
+    head = ["figure", *[f"house {w['seed']}" for w in houses]]
+    return houses, head + (["mean"] if len(houses) > 1 else [])
 
 
 def _table(title: str, head: list[str], keys: list[str], rows: list[dict], mean: bool):

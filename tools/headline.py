@@ -10,7 +10,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from mapping.errors import InputError
-from tools.bench import TARGETS, mean_of
+from tools.bench import TARGETS, house_columns, mean_of
 
 HEADLINE_START = "<!-- ssod bench --readme: the headline table starts here -->"
 HEADLINE_END = "<!-- ssod bench --readme: the headline table ends here -->"
@@ -100,9 +100,8 @@ def headline_table(results: dict) -> str:
     """The table (Markdown, no trailing newline) of ``results`` (``bench/results.json``'s
     content): the houses' columns, their mean where there are several, and each row's target
     (``bench.TARGETS``, where it has one)."""
-    houses = [w for w in results["worlds"] if w["seed"] != "all"]
+    houses, head = house_columns(results["worlds"])
     several = len(houses) > 1
-    head = ["figure", *(f"house {w['seed']}" for w in houses), *(["mean"] if several else [])]
     lines = ["| " + " | ".join([*head, "target"]) + " |", "|" + " --- |" * (len(head) + 1)]
     for row in ROWS:
         if not any(_number(w.get(k)) for w in houses for k in row.keys):
