@@ -86,7 +86,7 @@ def read_instance_boxes(folder: str | Path) -> dict[int, dict[str, Any]] | None:
     path = Path(folder) / INSTANCE_BOXES
     if not path.is_file():
         return None
-    document = _load_json(path)
+    document = load_json(path)
     instances = document.get("instances") if isinstance(document, dict) else None
     if not isinstance(instances, dict):
         raise InputError(path, "expected {'instances': {id: {centre_m, size_m, yaw_rad}}}")
@@ -128,7 +128,7 @@ def read_avd_annotations(
     path = Path(path)
     if instances is None:
         instances = read_instance_map(path.parent)
-    data = _load_json(path)
+    data = load_json(path)
     if not isinstance(data, dict):
         raise InputError(path, f"expected an object of images, got {type(data).__name__}")
     visibility = _read_visibility(path.parent / VISIBILITY, data)
@@ -195,7 +195,8 @@ def _read_categories(path: Path) -> dict[str, str]:
     return categories
 
 
-def _load_json(path: Path) -> Any:
+def load_json(path: Path) -> Any:
+    """The JSON document in ``path``, or an ``InputError`` naming the file (and the line)."""
     try:
         text = path.read_text(encoding="utf-8")
     except (OSError, UnicodeDecodeError) as e:
@@ -261,7 +262,7 @@ def _parse_moves(path: Path, image: str, entry: Mapping[str, Any]) -> dict[str, 
 def _read_visibility(path: Path, annotations: Mapping[str, Any]) -> dict[str, list[float | None]]:
     if not path.is_file():
         return {}
-    data = _load_json(path)
+    data = load_json(path)
     if not isinstance(data, dict):
         raise InputError(path, f"expected an object of images, got {type(data).__name__}")
     for image, values in data.items():

@@ -58,21 +58,13 @@ class GeometricProposals:
         self.plane_distance_m = plane_distance_m
         self.plane_min_share = plane_min_share
         self.plane_min_extent_m = plane_min_extent_m
-        if plane_extent_of not in get_args(PlaneExtentOf):
-            raise ValueError(
-                f"plane_extent_of must be one of {get_args(PlaneExtentOf)}, not {plane_extent_of!r}"
-            )
-        self.plane_extent_of = plane_extent_of
+        self.plane_extent_of = _one_of("plane_extent_of", plane_extent_of, PlaneExtentOf)
         self.max_planes = max_planes
         self.ransac_iterations = ransac_iterations
         self.ransac_points = ransac_points
         self.jump_ratios = tuple(jump_ratios)
         self.crease_deg = crease_deg
-        if crease_kind not in get_args(CreaseKind):
-            raise ValueError(
-                f"crease_kind must be one of {get_args(CreaseKind)}, not {crease_kind!r}"
-            )
-        self.crease_kind = crease_kind
+        self.crease_kind = _one_of("crease_kind", crease_kind, CreaseKind)
         self.merge_px = merge_px
         self.min_segment_px = min_segment_px
         self.nms_iou = nms_iou
@@ -173,6 +165,13 @@ class GeometricProposals:
         best = np.lexsort((rms, -counts))[0]
         distance = np.abs(np.einsum("ij,j->i", points, normals[best]) + offsets[best])
         return np.flatnonzero(distance < self.plane_distance_m)
+
+
+def _one_of(name: str, value: str, kind) -> str:
+    """``value`` where it is one of the ``Literal`` ``kind``'s; a ValueError naming ``name``."""
+    if value not in get_args(kind):
+        raise ValueError(f"{name} must be one of {get_args(kind)}, not {value!r}")
+    return value
 
 
 def largest_piece(pixels: np.ndarray, shape: tuple[int, int]) -> np.ndarray:

@@ -205,15 +205,12 @@ def run_bench(config: SsodConfig, quick: bool = False, progress=None) -> dict:
 
 def read_results(path: Path) -> dict:
     """An earlier run's ``results.json``, or an ``InputError`` naming the file."""
-    import json
+    from mapping.annotations import load_json
 
     path = Path(path)
     if not path.is_file():
         raise InputError(path, "no bench results here: `ssod bench` writes them")
-    try:
-        results = json.loads(path.read_text(encoding="utf-8"))
-    except (ValueError, UnicodeDecodeError) as err:
-        raise InputError(path, f"not JSON ({err})") from None
+    results = load_json(path)
     if not isinstance(results, dict) or not isinstance(results.get("worlds"), list):
         raise InputError(path, "not a results file of ssod bench (no 'worlds' list)")
     worlds = results["worlds"]
@@ -606,9 +603,14 @@ def _table(title: str, head: list[str], keys: list[str], rows: list[dict], mean:
     return lines
 
 
+def is_number(value) -> bool:
+    """Whether a figure is a number (a flag, None or text is not)."""
+    return isinstance(value, (int, float)) and not isinstance(value, bool)
+
+
 def mean_of(values) -> float | None:
     """The mean of the numbers among ``values`` (flags and None left out; None if none)."""
-    numbers = [v for v in values if isinstance(v, (int, float)) and not isinstance(v, bool)]
+    numbers = [v for v in values if is_number(v)]
     return float(np.mean(numbers)) if numbers else None
 
 
@@ -631,7 +633,7 @@ def _cell(value) -> str:
 def target_met(key: str, value) -> bool | None:
     """Whether ``value`` of figure ``key`` meets its target (None: no target or no value)."""
     rule = TARGETS.get(key)
-    if rule is None or not isinstance(value, (int, float)) or isinstance(value, bool):
+    if rule is None or not is_number(value):
         return None
     op, target = rule
     return bool({">=": value >= target, ">": value > target, "<=": value <= target}[op])

@@ -803,7 +803,9 @@ def bench_command(
         raise typer.BadParameter("only writes the headline table: give --readme FILE too",
                                  param_hint="--from-results")  # fmt: skip
     if readme is not None:
-        _headline_file(readme)  # before a run of half an hour, not after it
+        from tools.headline import headline_bounds
+
+        headline_bounds(readme)  # before a run of half an hour, not after it
     if from_results:
         results = read_results(Path(config.bench.out))
     else:
@@ -821,20 +823,10 @@ def bench_command(
         console.print(f"[red]targets missed:[/] {escape(', '.join(missed))}")
 
 
-def _headline_file(readme: Path) -> None:
-    """A clear error unless ``readme`` is a Markdown file with the headline table's markers."""
-    from tools.headline import headline_bounds
-
-    if not readme.is_file():
-        raise InputError(readme, "no such Markdown file to write the headline table into")
-    headline_bounds(readme)
-
-
 def _write_headline(readme: Path, results: dict) -> None:
     from mapping.imageio import atomic_write_text
     from tools.headline import headline_table, with_headline
 
-    _headline_file(readme)
     atomic_write_text(readme, with_headline(readme, headline_table(results)))
     console.print(f"headline table written into {escape(str(readme))}")
 

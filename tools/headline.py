@@ -10,7 +10,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from mapping.errors import InputError
-from tools.bench import TARGETS, house_columns, mean_of
+from tools.bench import TARGETS, house_columns, is_number, mean_of
 
 HEADLINE_START = "<!-- ssod bench --readme: the headline table starts here -->"
 HEADLINE_END = "<!-- ssod bench --readme: the headline table ends here -->"
@@ -104,7 +104,7 @@ def headline_table(results: dict) -> str:
     several = len(houses) > 1
     lines = ["| " + " | ".join([*head, "target"]) + " |", "|" + " --- |" * (len(head) + 1)]
     for row in ROWS:
-        if not any(_number(w.get(k)) for w in houses for k in row.keys):
+        if not any(is_number(w.get(k)) for w in houses for k in row.keys):
             continue
         cells = [_joined(row, [w.get(k) for k in row.keys], row.digits) for w in houses]
         if several:
@@ -116,11 +116,7 @@ def headline_table(results: dict) -> str:
 
 
 def _joined(row: Row, values: list, digits: int) -> str:
-    return row.joint.join(f"{v:.{digits}f}" if _number(v) else "-" for v in values)
-
-
-def _number(value) -> bool:
-    return isinstance(value, (int, float)) and not isinstance(value, bool)
+    return row.joint.join(f"{v:.{digits}f}" if is_number(v) else "-" for v in values)
 
 
 def _target(row: Row) -> str:
@@ -130,7 +126,10 @@ def _target(row: Row) -> str:
 
 def headline_bounds(readme: Path) -> tuple[list[str], int, int]:
     """(``readme``'s lines, the start marker's line, the end marker's line); an ``InputError``
-    naming the file unless each marker is a line of its own, once, the start first."""
+    naming the file unless it is a UTF-8 file whose markers are each a line of its own, once,
+    the start first."""
+    if not Path(readme).is_file():
+        raise InputError(readme, "no such Markdown file to write the headline table into")
     try:
         lines = Path(readme).read_text(encoding="utf-8").splitlines(keepends=True)
     except UnicodeDecodeError as err:
