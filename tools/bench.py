@@ -167,9 +167,9 @@ def house_synth(config: SsodConfig, seed: int, frames: int, captures: list[str],
 
 def run_bench(config: SsodConfig, quick: bool = False, progress=None) -> dict:
     """Run the suite (its first house only where ``quick``); returns (and writes to
-    ``config.bench.out`` and RESULTS.md beside it) the results."""
+    ``results_path(config, quick)`` and RESULTS.md beside it) the results."""
     started = time.perf_counter()
-    out = Path(config.bench.out)
+    out = results_path(config, quick)
     seeds = config.bench.seeds[:1] if quick else config.bench.seeds
     frames = config.bench.quick_frames if quick else config.bench.frames
     worlds = []
@@ -201,6 +201,12 @@ def run_bench(config: SsodConfig, quick: bool = False, progress=None) -> dict:
     imageio.atomic_write_text(out, _json(results))
     imageio.atomic_write_text(out.with_name(RESULTS_MD), results_markdown(results))
     return results
+
+
+def results_path(config: SsodConfig, quick: bool = False) -> Path:
+    """Where the suite's results go: a quick run's apart from the full suite's, so that it
+    never replaces the figures the README's table is."""
+    return Path(config.bench.quick_out if quick else config.bench.out)
 
 
 def read_results(path: Path) -> dict:

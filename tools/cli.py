@@ -764,7 +764,10 @@ def _info_rows(info: SequenceInfo) -> list[tuple[str, str]]:
 @app.command("bench")
 def bench_command(
     out: Annotated[
-        Path | None, typer.Option("--out", help="Results file (default: config).")
+        Path | None,
+        typer.Option(
+            "--out", help="Results file (default: bench.out; with --quick bench.quick_out)."
+        ),
     ] = None,
     frames: Annotated[int | None, typer.Option("--frames", help="Frames of each scan.")] = None,
     quick: Annotated[
@@ -772,7 +775,7 @@ def bench_command(
         typer.Option(
             "--quick",
             help=f"The first house only, bench.quick_frames a scan, {_SHORT_STEPS} training"
-            " steps, no tour.",
+            " steps, no tour; results in bench.quick_out, apart from the full suite's.",
         ),
     ] = False,
     readme: Annotated[
@@ -787,27 +790,31 @@ def bench_command(
         bool,
         typer.Option(
             "--from-results",
-            help="Run nothing: take the figures from the results file (--out) as they are.",
+            help="Run nothing: take the figures from the results file (--out; with --quick the"
+            " quick form's) as they are.",
         ),
     ] = False,
 ) -> None:
     """Run the benchmark suite (three houses, each through `ssod run`, the baselines and a
     robot tour); results.json and RESULTS.md (tables by stage) are written."""
-    from tools.bench import read_results, run_bench
+    from tools.bench import read_results, results_path, run_bench
 
     preset = BENCH_QUICK_PRESET if quick else BENCH_PRESET
     config = with_overrides(load_config(State.config_path, preset), "bench",
-                            out=str(out) if out else None,
-                            **{"quick_frames" if quick else "frames": frames})  # fmt: skip
+                            **{"quick_out" if quick else "out": str(out) if out else None,
+                               "quick_frames" if quick else "frames": frames})  # fmt: skip
     if from_results and readme is None:
         raise typer.BadParameter("only writes the headline table: give --readme FILE too",
+                                 param_hint="--from-results")  # fmt: skip
+    if from_results and frames is not None:
+        raise typer.BadParameter("runs nothing, so it takes no --frames",
                                  param_hint="--from-results")  # fmt: skip
     if readme is not None:
         from tools.headline import headline_bounds
 
         headline_bounds(readme)  # before a run of half an hour, not after it
     if from_results:
-        results = read_results(Path(config.bench.out))
+        results = read_results(results_path(config, quick))
     else:
         results = _run_stage(run_bench, config, quick=quick)
     if readme is not None:
@@ -816,8 +823,8 @@ def bench_command(
         return
     suite = results["worlds"][-1]
     minutes = suite.get("suite_minutes", suite.get("suite_minutes_quick"))
-    console.print(f"bench took {minutes:.1f} min; results: {escape(str(config.bench.out))} "
-                  "and RESULTS.md beside it")  # fmt: skip
+    where = escape(str(results_path(config, quick)))
+    console.print(f"bench took {minutes:.1f} min; results: {where} and RESULTS.md beside it")
     missed = [k for k, v in results["summary"].items() if v["met"] is False]
     if missed:
         console.print(f"[red]targets missed:[/] {escape(', '.join(missed))}")

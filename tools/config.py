@@ -168,6 +168,11 @@ class BenchConfig(Section):
     frames: int = Field(300, ge=10, description="Frames of each scan (grid scans and tours).")
     quick_frames: int = Field(150, ge=10, description="Frames of each scan in `--quick`.")
     out: Path = Field(Path("bench/results.json"), description="Where the results are written.")
+    quick_out: Path = Field(
+        Path("bench/quick/results.json"),
+        description="Where `--quick` writes its results, apart from the full suite's (its"
+        " worlds and runs under houses/ beside them).",
+    )
 
 
 class BatchConfig(Section):

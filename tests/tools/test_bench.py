@@ -80,9 +80,11 @@ QUICK_HOUSE = {
 def quick_bench(tmp_path_factory):
     from tools.config import validated
 
-    out = tmp_path_factory.mktemp("bench") / "results.json"
+    folder = tmp_path_factory.mktemp("bench")
+    out, full = folder / "quick" / "results.json", folder / "results.json"
     config = validated(
-        QUICK_HOUSE | {"bench": {"seeds": [3, 4], "quick_frames": 24, "out": str(out)}}
+        QUICK_HOUSE
+        | {"bench": {"seeds": [3, 4], "quick_frames": 24, "out": str(full), "quick_out": str(out)}}
     )
     with pytest.MonkeyPatch.context() as mp:
         original = bench.meanshift_seconds
@@ -96,6 +98,7 @@ def test_the_quick_form_runs_the_first_house_through_the_pipeline(quick_bench):
 
     out, results = quick_bench
     assert json.loads(out.read_text()) == json.loads(json.dumps(results))
+    assert sorted(p.name for p in out.parent.parent.iterdir()) == ["quick"]  # the full's kept
     (house, suite) = results["worlds"]
     assert house["seed"] == 3 and house["frames"] == 24 and suite["seed"] == "all"
     assert "suite_minutes_quick" in suite and "suite_minutes" not in suite
@@ -211,6 +214,39 @@ def test_ssod_bench_from_results_writes_the_table_and_runs_nothing(ssod, tmp_pat
     assert code == 0, err
     assert "| discovery recall (same) | 0.80 | ≥ 0.75 |" in readme.read_text()
     assert sorted(p.name for p in tmp_path.iterdir()) == ["README.md", "results.json"]
+
+
+def test_ssod_bench_quick_reads_and_writes_apart_from_the_full_suite(ssod, tmp_path, monkeypatch):
+    from pathlib import Path
+
+    from tools.headline import HEADLINE_END, HEADLINE_START
+
+    written = []
+
+    def suite(config, quick, progress):
+        written.append((bench.results_path(config, quick), quick))
+        return {"worlds": [{"seed": "all", "suite_minutes_quick": 1.0}], "summary": {}}
+
+    monkeypatch.setattr(bench, "run_bench", suite)
+    monkeypatch.chdir(tmp_path)
+    code, _, err = ssod("bench", "--quick")
+    assert code == 0, err
+    assert written == [(Path("bench/quick/results.json"), True)]
+    (tmp_path / "bench" / "quick").mkdir(parents=True)
+    (tmp_path / "bench" / "quick" / "results.json").write_text(
+        json.dumps({"worlds": [{"seed": 7, "discovery_recall": 0.5}]})
+    )
+    (tmp_path / "bench" / "results.json").write_text(
+        json.dumps({"worlds": [{"seed": 7, "discovery_recall": 0.9}]})
+    )
+    readme = tmp_path / "README.md"
+    for flag, shown in ((["--quick"], "0.50"), ([], "0.90")):
+        readme.write_text(f"{HEADLINE_START}\n{HEADLINE_END}\n")
+        code, _, err = ssod("bench", "--from-results", *flag, "--readme", readme)
+        assert code == 0, err
+        assert f"| discovery recall (same) | {shown} | ≥ 0.75 |" in readme.read_text()
+    code, _, err = ssod("bench", "--from-results", "--frames", "20", "--readme", readme)
+    assert code == 2 and "--frames" in err
 
 
 def test_ssod_bench_refuses_a_readme_without_markers_before_it_runs(ssod, tmp_path, monkeypatch):
