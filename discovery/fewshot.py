@@ -18,15 +18,21 @@ import numpy as np
 BACKGROUND = 0  # the class id of "no object" in every head
 
 
-def draw_examples(instance: np.ndarray, k: int, rng: np.random.Generator) -> np.ndarray:
-    """Indices of up to ``k`` rows per instance (> 0) of ``instance`` (N,), drawn at random;
-    sorted."""
+def draw_examples(
+    instance: np.ndarray, shots: list[int], rng: np.random.Generator
+) -> dict[int, np.ndarray]:
+    """{k: sorted indices of up to ``k`` rows per instance (> 0) of ``instance`` (N,)} for each
+    k of ``shots``, nested: one random order of each instance's rows, its first k taken, so
+    every k's examples hold the smaller k's. A curve over k then shows what more labelled
+    boxes add to the same ones, not another draw's luck at each k."""
     instance = np.asarray(instance)
-    picked = []
-    for i in np.unique(instance[instance > 0]):
-        rows = np.flatnonzero(instance == i)
-        picked.append(rng.choice(rows, min(k, len(rows)), replace=False))
-    return np.sort(np.concatenate(picked)) if picked else np.zeros(0, np.int64)
+    orders = [
+        rng.permutation(np.flatnonzero(instance == i)) for i in np.unique(instance[instance > 0])
+    ]
+    return {
+        k: np.sort(np.concatenate([o[:k] for o in orders])) if orders else np.zeros(0, np.int64)
+        for k in shots
+    }
 
 
 def nearest_example(

@@ -792,11 +792,13 @@ def merged(base: dict, over: dict) -> dict:
 
 
 # What ``ssod bench`` changes from the defaults, so three houses fit in 45 minutes on two cores:
-# the demo's few-shot budget. Training is the default's 2,000 steps: the figures after it are
-# those of the embedding a user gets (on tuning worlds 16, 18, 19, 21, 22 at two training
-# seeds, 400 steps left retrieval, SSOD-Cluster and discovery's precision lower; README).
+# the supervised baseline at k = 1 only, 100 steps. Training is the default's 2,000 steps: the
+# figures after it are those of the embedding a user gets (on tuning worlds 16, 18, 19, 21, 22
+# at two training seeds, 400 steps left retrieval, SSOD-Cluster and discovery's precision
+# lower; README). Six few-shot draws, not the default's three: one draw's SSOD-Dist k = 1 moves
+# by 0.03-0.05 mAP on tuning worlds 16 and 18, and a draw costs ~14 s a house.
 BENCH_PRESET: dict = {
-    "fewshot": {"draws": 2, "supervised_shots": [1], "supervised_steps": 100},
+    "fewshot": {"draws": 6, "supervised_shots": [1], "supervised_steps": 100},
 }
 
 # A fifth of the default's training, for the runs that must fit in ten minutes on two cores.
@@ -807,11 +809,12 @@ BENCH_QUICK_PRESET: dict = merged(BENCH_PRESET, SHORT_TRAINING)
 
 
 # What ``ssod demo`` changes from the defaults so the whole pipeline fits in ten minutes on two
-# cores (the README's figure): the quick bench's budget and the house; a --config file goes
-# over it.
+# cores (the README's figure): the quick bench's budget with two few-shot draws, and the house;
+# a --config file goes over it.
 DEMO_PRESET: dict = merged(
     BENCH_QUICK_PRESET,
     {
+        "fewshot": {"draws": 2},
         # Each scan's grid capture: the robot looks around at every place; the tour sees a few
         # rooms only. House 23 (two rooms, 32 instances) was picked among seeds 1-40 by how
         # many object views over the paper's size filter its grid scans hold (a projection

@@ -10,6 +10,9 @@ paper's tables compare, and writes into ``TEST_RUN/fewshot/``:
   ``detector_cluster.pt``: detectors ``ssod detect`` applies to new frames;
 - ``fewshot_map.png``: mAP over k for each method.
 
+Each draw orders every instance's annotated boxes of the training scan at random once and gives
+each k its first k (``draw_examples``): a draw's k = 3 boxes hold its k = 1 box, as few-shot
+detection benchmarks nest their shots, so the curve over k compares like with like.
 Methods: ``ssod_dist`` (k labelled boxes per instance, nearest labelled embedding, score
 2 - distance), ``baseline.untrained`` (the same on the untrained embedder),
 ``baseline.supervised`` (the same network trained on the k boxes with labels), with
@@ -162,11 +165,12 @@ def fewshot(
     objects = np.flatnonzero(kind > 0)
     largest = max(cfg.shots)
     supervised_shots = set(cfg.supervised_shots or cfg.shots)
+    drawn = [draw_examples(kind[objects], cfg.shots, np.random.default_rng([cfg.seed, d]))
+             for d in range(cfg.draws)]  # fmt: skip
     for k in sorted(cfg.shots):
         step(f"{k}-shot")
         for d in range(cfg.draws):
-            rng = np.random.default_rng([cfg.seed, k, d])
-            ex = objects[draw_examples(kind[objects], k, rng)]
+            ex = objects[drawn[d][k]]
             test_v, train_v = vectors["trained"]
             dist = NearestExamples(train_v[ex], kind[ex])
             per_draw["ssod_dist"].setdefault(k, []).append(

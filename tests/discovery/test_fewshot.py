@@ -53,7 +53,7 @@ def _map(images, frame, boxes, classified, named) -> float:
 def test_well_separated_embeddings_reach_map_one():
     rng = np.random.default_rng(0)
     images, frame, boxes, truth, vectors, named = _world(rng)
-    labelled = draw_examples(truth, 1, rng)
+    labelled = draw_examples(truth, [1], rng)[1]
     dist = NearestExamples(vectors[labelled], truth[labelled])
     assert _map(images, frame, boxes, dist.classify(vectors), named) == pytest.approx(1.0)
 
@@ -61,7 +61,7 @@ def test_well_separated_embeddings_reach_map_one():
 def test_shuffled_labels_score_near_zero():
     rng = np.random.default_rng(1)
     images, frame, boxes, truth, vectors, named = _world(rng)
-    labelled = draw_examples(truth, 3, rng)
+    labelled = draw_examples(truth, [3], rng)[3]
     ids = np.unique(truth[labelled])
     shuffled = dict(zip(ids, np.roll(ids, 1)))  # every instance named as another
     dist = NearestExamples(vectors[labelled], np.array([shuffled[t] for t in truth[labelled]]))
@@ -74,11 +74,21 @@ def test_scores_are_two_minus_distance():
     assert labels.tolist() == [7] and scores[0] == pytest.approx(2 - np.hypot(0.6, 0.2), abs=1e-6)
 
 
-def test_draws_take_k_boxes_of_each_instance():
-    instance = np.array([0, 1, 1, 1, 2, 2, 0, 3])
-    picked = draw_examples(instance, 2, np.random.default_rng(0))
-    counts = dict(zip(*np.unique(instance[picked], return_counts=True)))
-    assert counts == {1: 2, 2: 2, 3: 1} and 0 not in instance[picked]
+def test_draws_take_k_boxes_of_each_instance_nested_over_k():
+    instance = np.array([0, 1, 1, 1, 2, 2, 0, 3, 1, 1, 2])
+    for seed in range(20):
+        drawn = draw_examples(instance, [1, 2, 4], np.random.default_rng(seed))
+        for k, expected in ((1, {1: 1, 2: 1, 3: 1}), (2, {1: 2, 2: 2, 3: 1}),
+                            (4, {1: 4, 2: 3, 3: 1})):  # fmt: skip
+            picked = drawn[k]
+            assert dict(zip(*np.unique(instance[picked], return_counts=True))) == expected
+            assert 0 not in instance[picked] and list(picked) == sorted(set(picked))
+        assert set(drawn[1]) <= set(drawn[2]) <= set(drawn[4])
+    ones = set()
+    for s in range(20):
+        picked = draw_examples(instance, [1], np.random.default_rng(s))[1]
+        ones |= {int(i) for i in picked if instance[i] == 1}
+    assert ones == {1, 2, 3, 8, 9}  # instance 1's box is drawn at random among its five
 
 
 def test_head_separates_named_objects_from_background():
