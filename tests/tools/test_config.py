@@ -234,7 +234,9 @@ def test_the_bench_trains_as_a_user_does_and_its_quick_form_as_the_demo():
     demo = load_config(None, DEMO_PRESET)
     assert quick.perception.embedding == demo.perception.embedding
     assert quick.perception.embedding.steps < default.steps
-    assert quick.fewshot == demo.fewshot == load_config(None, BENCH_PRESET).fewshot
+    full = load_config(None, BENCH_PRESET).fewshot
+    assert quick.fewshot == full and full.draws > SsodConfig().fewshot.draws  # less draw noise
+    assert demo.fewshot == full.model_copy(update={"draws": 2})  # the demo's ten minutes
 
 
 def test_sections_are_frozen():
