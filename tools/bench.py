@@ -11,7 +11,8 @@ and by its baselines (KISS-ICP alone, Open3D RGB-D odometry alone), and timed fo
 and reading; last, mean-shift on 20,000 embeddings. ``--quick`` is the first house alone, its
 scans ``bench.quick_frames`` long, no tour. Worlds and runs stay under ``houses/<seed>/``
 beside the results (a world is reused while its config is unchanged; the runs start afresh).
-Results go to ``bench.out`` as JSON and ``RESULTS.md`` beside it (both written atomically),
+Results go to ``bench.out`` (``--quick``: ``bench.quick_out``, by default ``quick/`` beside it)
+as JSON and ``RESULTS.md`` beside them (both written atomically),
 each figure with its target and whether it was met.
 """
 
@@ -206,7 +207,12 @@ def run_bench(config: SsodConfig, quick: bool = False, progress=None) -> dict:
 def results_path(config: SsodConfig, quick: bool = False) -> Path:
     """Where the suite's results go: a quick run's apart from the full suite's, so that it
     never replaces the figures the README's table is."""
-    return Path(config.bench.quick_out if quick else config.bench.out)
+    out = Path(config.bench.out)
+    if not quick:
+        return out
+    return (
+        Path(config.bench.quick_out) if config.bench.quick_out else out.parent / "quick" / out.name
+    )
 
 
 def read_results(path: Path) -> dict:

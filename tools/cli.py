@@ -790,8 +790,7 @@ def bench_command(
         bool,
         typer.Option(
             "--from-results",
-            help="Run nothing: take the figures from the results file (--out; with --quick the"
-            " quick form's) as they are.",
+            help="Run nothing: take the figures from the results file (--out) as they are.",
         ),
     ] = False,
 ) -> None:
@@ -799,16 +798,19 @@ def bench_command(
     robot tour); results.json and RESULTS.md (tables by stage) are written."""
     from tools.bench import read_results, results_path, run_bench
 
-    preset = BENCH_QUICK_PRESET if quick else BENCH_PRESET
-    config = with_overrides(load_config(State.config_path, preset), "bench",
-                            **{"quick_out" if quick else "out": str(out) if out else None,
-                               "quick_frames" if quick else "frames": frames})  # fmt: skip
     if from_results and readme is None:
         raise typer.BadParameter("only writes the headline table: give --readme FILE too",
                                  param_hint="--from-results")  # fmt: skip
     if from_results and frames is not None:
         raise typer.BadParameter("runs nothing, so it takes no --frames",
                                  param_hint="--from-results")  # fmt: skip
+    if quick and readme is not None:
+        raise typer.BadParameter("the headline table is the full suite's, not one house's",
+                                 param_hint="--quick with --readme")  # fmt: skip
+    preset = BENCH_QUICK_PRESET if quick else BENCH_PRESET
+    config = with_overrides(load_config(State.config_path, preset), "bench",
+                            **{"quick_out" if quick else "out": str(out) if out else None,
+                               "quick_frames" if quick else "frames": frames})  # fmt: skip
     if readme is not None:
         from tools.headline import headline_bounds
 

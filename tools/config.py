@@ -167,11 +167,13 @@ class BenchConfig(Section):
     )
     frames: int = Field(300, ge=10, description="Frames of each scan (grid scans and tours).")
     quick_frames: int = Field(150, ge=10, description="Frames of each scan in `--quick`.")
-    out: Path = Field(Path("bench/results.json"), description="Where the results are written.")
-    quick_out: Path = Field(
-        Path("bench/quick/results.json"),
+    out: Path = Field(
+        Path("bench/results.json"), description="Where the full suite's results are written."
+    )
+    quick_out: Path | None = Field(
+        None,
         description="Where `--quick` writes its results, apart from the full suite's (its"
-        " worlds and runs under houses/ beside them).",
+        " worlds and runs under houses/ beside them); null = quick/ beside `out`.",
     )
 
 
@@ -804,17 +806,16 @@ BENCH_PRESET: dict = {
 # A fifth of the default's training, for the runs that must fit in ten minutes on two cores.
 SHORT_TRAINING: dict = {"perception": {"embedding": {"steps": 400, "lr_decay_every": 200}}}
 
-# ``ssod bench --quick``, a smoke test of ten minutes.
-BENCH_QUICK_PRESET: dict = merged(BENCH_PRESET, SHORT_TRAINING)
+# ``ssod bench --quick``, a smoke test of ten minutes: two few-shot draws.
+BENCH_QUICK_PRESET: dict = merged(merged(BENCH_PRESET, SHORT_TRAINING), {"fewshot": {"draws": 2}})
 
 
 # What ``ssod demo`` changes from the defaults so the whole pipeline fits in ten minutes on two
-# cores (the README's figure): the quick bench's budget with two few-shot draws, and the house;
-# a --config file goes over it.
+# cores (the README's figure): the quick bench's budget and the house; a --config file goes
+# over it.
 DEMO_PRESET: dict = merged(
     BENCH_QUICK_PRESET,
     {
-        "fewshot": {"draws": 2},
         # Each scan's grid capture: the robot looks around at every place; the tour sees a few
         # rooms only. House 23 (two rooms, 32 instances) was picked among seeds 1-40 by how
         # many object views over the paper's size filter its grid scans hold (a projection

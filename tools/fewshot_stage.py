@@ -138,7 +138,7 @@ def fewshot(
     (out / "detections").mkdir(parents=True, exist_ok=True)
     imageio.atomic_write_text(out / "coco_gt.json", json.dumps(gt))
 
-    step = _stepper(progress, 2 + len(cfg.shots))
+    step = _stepper(progress, 2 + len(set(cfg.shots)))
     step("embed")
     untrained = initial_embedder(emb_cfg)
     test_inputs = model_inputs(model, test_seq, test_table, emb_cfg)
@@ -167,7 +167,7 @@ def fewshot(
     supervised_shots = set(cfg.supervised_shots or cfg.shots)
     drawn = [draw_examples(kind[objects], cfg.shots, np.random.default_rng([cfg.seed, d]))
              for d in range(cfg.draws)]  # fmt: skip
-    for k in sorted(cfg.shots):
+    for k in sorted(set(cfg.shots)):
         step(f"{k}-shot")
         for d in range(cfg.draws):
             ex = objects[drawn[d][k]]

@@ -229,6 +229,7 @@ def test_ssod_bench_quick_reads_and_writes_apart_from_the_full_suite(ssod, tmp_p
 
     monkeypatch.setattr(bench, "run_bench", suite)
     monkeypatch.chdir(tmp_path)
+    (tmp_path / "c.yaml").write_text("bench: {out: elsewhere/x.json}\n")  # quick/ beside it
     code, _, err = ssod("bench", "--quick")
     assert code == 0, err
     assert written == [(Path("bench/quick/results.json"), True)]
@@ -240,13 +241,18 @@ def test_ssod_bench_quick_reads_and_writes_apart_from_the_full_suite(ssod, tmp_p
         json.dumps({"worlds": [{"seed": 7, "discovery_recall": 0.9}]})
     )
     readme = tmp_path / "README.md"
-    for flag, shown in ((["--quick"], "0.50"), ([], "0.90")):
-        readme.write_text(f"{HEADLINE_START}\n{HEADLINE_END}\n")
-        code, _, err = ssod("bench", "--from-results", *flag, "--readme", readme)
-        assert code == 0, err
-        assert f"| discovery recall (same) | {shown} | ≥ 0.75 |" in readme.read_text()
-    code, _, err = ssod("bench", "--from-results", "--frames", "20", "--readme", readme)
-    assert code == 2 and "--frames" in err
+    readme.write_text(f"{HEADLINE_START}\n{HEADLINE_END}\n")
+    code, _, err = ssod("bench", "--from-results", "--readme", readme)
+    assert code == 0, err
+    assert "| discovery recall (same) | 0.90 | ≥ 0.75 |" in readme.read_text()
+    for refused, hint in ((["--frames", "5"], "--frames"), (["--quick"], "full suite")):
+        code, _, err = ssod("bench", "--from-results", *refused, "--readme", readme)
+        assert code == 2 and hint in err, err
+    code, _, err = ssod("bench", "--quick", "--out", "mine/r.json")
+    assert code == 0, err
+    code, _, err = ssod("-c", tmp_path / "c.yaml", "bench", "--quick")
+    assert code == 0, err
+    assert written[1:] == [(Path("mine/r.json"), True), (Path("elsewhere/quick/x.json"), True)]
 
 
 def test_ssod_bench_refuses_a_readme_without_markers_before_it_runs(ssod, tmp_path, monkeypatch):

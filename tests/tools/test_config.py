@@ -235,8 +235,8 @@ def test_the_bench_trains_as_a_user_does_and_its_quick_form_as_the_demo():
     assert quick.perception.embedding == demo.perception.embedding
     assert quick.perception.embedding.steps < default.steps
     full = load_config(None, BENCH_PRESET).fewshot
-    assert quick.fewshot == full and full.draws > SsodConfig().fewshot.draws  # less draw noise
-    assert demo.fewshot == full.model_copy(update={"draws": 2})  # the demo's ten minutes
+    assert full.draws > SsodConfig().fewshot.draws  # less draw noise in the figures
+    assert quick.fewshot == demo.fewshot == full.model_copy(update={"draws": 2})  # ten minutes
 
 
 def test_sections_are_frozen():

@@ -351,3 +351,31 @@ def test_the_prototype_detector_holds_one_unit_mean_per_named_instance(ssod, dis
     for vector, label in zip(classifier.vectors, classifier.labels):
         mean = vectors[target == label].mean(axis=0)
         np.testing.assert_allclose(vector, mean / np.linalg.norm(mean), rtol=1e-5, atol=1e-6)
+
+
+def test_fewshot_gives_each_draw_nested_examples_over_k(discovered, tmp_path, monkeypatch):
+    """Every method of a draw takes its k boxes from one order of each instance's boxes: a
+    draw's k = 1 examples are among its k = 2 ones."""
+    import yaml
+
+    from tools import fewshot_stage
+    from tools.config import validated
+
+    root, _, _ = discovered
+    for name in ("g1", "g2"):
+        shutil.copytree(root / name, tmp_path / name)
+    made = []
+
+    class Recorded(fewshot_stage.NearestExamples):
+        def __init__(self, vectors, labels):
+            super().__init__(vectors, labels)
+            made.append({row.tobytes() for row in vectors})
+
+    monkeypatch.setattr(fewshot_stage, "NearestExamples", Recorded)
+    data = yaml.safe_load(QUICK)
+    data["fewshot"] |= {"supervised": False, "untrained_shots": [1, 2]}
+    fewshot_stage.fewshot(tmp_path / "g1", tmp_path / "g2", validated(data))
+    # per k (1, 2) and draw (0, 1): SSOD-Dist's examples, then the untrained network's
+    (d0, u0), (d1, u1), (e0, v0), (e1, v1) = zip(made[0:8:2], made[1:8:2])
+    assert d0 <= e0 and d1 <= e1 and u0 <= v0 and u1 <= v1
+    assert len(e0) > len(d0) and len(made) == 8
