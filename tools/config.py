@@ -510,11 +510,11 @@ class DiscoveryConfig(Section):
     """Object discovery by mean-shift over one environment's embeddings (``ssod discover``)."""
 
     bandwidth: float = Field(
-        0.3,
+        0.25,
         gt=0,
         le=2,
-        description="Mean-shift bandwidth (flat kernel); chosen on tuning worlds 13 and 14 (the"
-        " paper used 0.6 on its embedding).",
+        description="Mean-shift bandwidth (flat kernel); chosen on tuning worlds 16, 18 and 21"
+        " with the 2,000-step embedding (the paper used 0.6 on its embedding; README).",
     )
     min_members: int = Field(8, ge=1, description="Clusters with fewer proposals are dropped.")
     objects_only: bool = Field(
@@ -540,7 +540,7 @@ class DiscoveryConfig(Section):
         " nearest tenth (m).",
     )
     sweep: list[float] = Field(
-        default_factory=lambda: [0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 1.0],
+        default_factory=lambda: [0.2, 0.25, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 1.0],
         description="Bandwidths of the precision/recall curve (with annotations).",
     )
     chunk: int = Field(2048, ge=1, description="Seeds climbed at once (memory ~ chunk x N).")
