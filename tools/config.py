@@ -520,7 +520,8 @@ class DiscoveryConfig(Section):
     objects_only: bool = Field(
         False,
         description="Cluster only the object-like proposals (perception.embedding's object_*"
-        " thresholds); the rest stay unclustered.",
+        " thresholds); the rest stay unclustered. Off: on tuning worlds it cost more recall"
+        " than it gained precision (README).",
     )
     place_radius_m: float = Field(
         0.4,
