@@ -138,7 +138,8 @@ def fewshot(
     (out / "detections").mkdir(parents=True, exist_ok=True)
     imageio.atomic_write_text(out / "coco_gt.json", json.dumps(gt))
 
-    step = _stepper(progress, 2 + len(set(cfg.shots)))
+    shots = sorted(set(cfg.shots))  # a k given twice is scored once
+    step = _stepper(progress, 2 + len(shots))
     step("embed")
     untrained = initial_embedder(emb_cfg)
     test_inputs = model_inputs(model, test_seq, test_table, emb_cfg)
@@ -163,11 +164,11 @@ def fewshot(
         "supervised_frcnn": {},
     }
     objects = np.flatnonzero(kind > 0)
-    largest = max(cfg.shots)
+    largest = shots[-1]
     supervised_shots = set(cfg.supervised_shots or cfg.shots)
-    drawn = [draw_examples(kind[objects], cfg.shots, np.random.default_rng([cfg.seed, d]))
+    drawn = [draw_examples(kind[objects], shots, np.random.default_rng([cfg.seed, d]))
              for d in range(cfg.draws)]  # fmt: skip
-    for k in sorted(set(cfg.shots)):
+    for k in shots:
         step(f"{k}-shot")
         for d in range(cfg.draws):
             ex = objects[drawn[d][k]]
