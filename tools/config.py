@@ -10,7 +10,7 @@ from pathlib import Path
 from typing import Literal
 
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from mapping.camera import MODELS
 from mapping.errors import InputError
@@ -615,6 +615,13 @@ class FewshotConfig(Section):
     frcnn_steps: int = Field(500, ge=1, description="Fine-tuning: SGD steps of 2 frames.")
     frcnn_lr: float = Field(0.005, gt=0, le=1, description="Fine-tuning: SGD learning rate.")
     seed: int = Field(0, ge=0, description="Seed of the draws and the supervised training.")
+
+    @field_validator("shots", "untrained_shots", "supervised_shots")
+    @classmethod
+    def _sorted_unique(cls, ks: list[int] | None) -> list[int] | None:
+        # A k given twice is one k: the stage scores it once, and either spelling of the same
+        # ks resolves to one config (one stage key).
+        return None if ks is None else sorted(set(ks))
 
     @model_validator(mode="after")
     def _positive_shots(self) -> FewshotConfig:

@@ -138,7 +138,7 @@ def fewshot(
     (out / "detections").mkdir(parents=True, exist_ok=True)
     imageio.atomic_write_text(out / "coco_gt.json", json.dumps(gt))
 
-    shots = sorted(set(cfg.shots))  # a k given twice is scored once
+    shots = cfg.shots  # sorted, each k once (the config's validator)
     step = _stepper(progress, 2 + len(shots))
     step("embed")
     untrained = initial_embedder(emb_cfg)

@@ -149,6 +149,19 @@ def test_cross_field_checks(tmp_path):
         validated({"synth": {"camera": {"model": "FISHEYE9"}}})
 
 
+def test_few_shot_ks_resolve_sorted_and_once():
+    fewshot = validated(
+        {"fewshot": {"shots": [5, 1, 5], "untrained_shots": [5, 1], "supervised_shots": [3, 3]}}
+    ).fewshot
+    assert (fewshot.shots, fewshot.untrained_shots, fewshot.supervised_shots) == (
+        [1, 5],
+        [1, 5],
+        [3],
+    )
+    assert validated({"fewshot": {"shots": [10, 1, 5, 3]}}) == validated({})
+    assert validated({}).fewshot.supervised_shots is None
+
+
 def test_several_problems_report_the_first_and_count_the_rest():
     with pytest.raises(InputError, match=r"\(and 1 more\)$"):
         validated({"synth": {"instances": 0}, "reader": {"resize_width": -3}})
