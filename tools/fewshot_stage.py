@@ -138,8 +138,7 @@ def fewshot(
     (out / "detections").mkdir(parents=True, exist_ok=True)
     imageio.atomic_write_text(out / "coco_gt.json", json.dumps(gt))
 
-    shots = cfg.shots  # sorted, each k once (the config's validator)
-    step = _stepper(progress, 2 + len(shots))
+    step = _stepper(progress, 2 + len(cfg.shots))  # the config's ks: sorted, each once
     step("embed")
     untrained = initial_embedder(emb_cfg)
     test_inputs = model_inputs(model, test_seq, test_table, emb_cfg)
@@ -164,11 +163,11 @@ def fewshot(
         "supervised_frcnn": {},
     }
     objects = np.flatnonzero(kind > 0)
-    largest = shots[-1]
-    supervised_shots = set(cfg.supervised_shots or cfg.shots)
-    drawn = [draw_examples(kind[objects], shots, np.random.default_rng([cfg.seed, d]))
+    largest = cfg.shots[-1]
+    supervised_shots = cfg.supervised_shots or cfg.shots
+    drawn = [draw_examples(kind[objects], cfg.shots, np.random.default_rng([cfg.seed, d]))
              for d in range(cfg.draws)]  # fmt: skip
-    for k in shots:
+    for k in cfg.shots:
         step(f"{k}-shot")
         for d in range(cfg.draws):
             ex = objects[drawn[d][k]]
@@ -255,7 +254,7 @@ def fewshot(
             "train_run": str(train_run),
             "instances": len(instances),
             "draws": cfg.draws,
-            "shots": sorted(cfg.shots),
+            "shots": cfg.shots,
             "seconds": time.perf_counter() - started,
         },
     }
