@@ -47,6 +47,7 @@ class GeometricProposals:
         jump_ratios: tuple[float, ...] = (0.01, 0.03),
         crease_deg: float | None = 30.0,
         crease_kind: CreaseKind = "concave",
+        cut_at_holes: bool = True,
         merge_px: int = 0,
         min_segment_px: int = 6,
         nms_iou: float = 0.7,
@@ -65,6 +66,7 @@ class GeometricProposals:
         self.jump_ratios = tuple(jump_ratios)
         self.crease_deg = crease_deg
         self.crease_kind = _one_of("crease_kind", crease_kind, CreaseKind)
+        self.cut_at_holes = cut_at_holes
         self.merge_px = merge_px
         self.min_segment_px = min_segment_px
         self.nms_iou = nms_iou
@@ -83,7 +85,7 @@ class GeometricProposals:
         )
         masks = []
         for ratio in self.jump_ratios:
-            cuts = [depth_edges(depth, ratio)]
+            cuts = [depth_edges(depth, ratio, self.cut_at_holes)]
             if creases is not None:
                 cuts.append(cuts[0] | creases)
             for cut in cuts:
@@ -197,9 +199,19 @@ def minor_extent_m(points: np.ndarray) -> float:
     return float(np.sqrt(12.0) * spread[1]) if len(spread) > 1 else 0.0
 
 
-def depth_edges(depth_m: np.ndarray, ratio: float) -> np.ndarray:
+def depth_edges(depth_m: np.ndarray, ratio: float, cut_at_holes: bool = True) -> np.ndarray:
     """HxW mask of the far side of depth jumps above ``ratio`` of the depth: the background
-    pixel is cut, so the object in front keeps its whole silhouette."""
+    pixel is cut, so the object in front keeps its whole silhouette.
+
+    With ``cut_at_holes`` a hole (no depth, 0) counts as a nearer surface, so every pixel beside
+    one is cut: an object loses a ring wherever its depth runs out (a box's side face at a
+    grazing angle, an occlusion shadow, a speckle), and a box near the size filter falls under
+    it. Kept as the default because it measured better downstream (README, geometric)."""
+    if not cut_at_holes:
+        known = depth_m > 0
+        jump_x = np.where(known[:, 1:] & known[:, :-1], np.diff(depth_m, axis=1), 0.0)
+        jump_y = np.where(known[1:] & known[:-1], np.diff(depth_m, axis=0), 0.0)
+        return far_sides(depth_m, jump_x, jump_y, ratio)
     return far_sides(depth_m, np.diff(depth_m, axis=1), np.diff(depth_m, axis=0), ratio)
 
 

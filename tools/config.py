@@ -340,6 +340,11 @@ class GeometricConfig(Section):
         " support; an object's own convex edges kept), or any turn (with crease_deg 40: the"
         " cut before 2026-12-18's eleventh benchmark run).",
     )
+    cut_at_holes: bool = Field(
+        True,
+        description="Cut the pixels beside a hole (no depth) as the far side of a jump; false"
+        " keeps them (proposal recall and SSOD-Dist up, discovery down on tuning worlds; README).",
+    )
     merge_px: int = Field(0, ge=0, description="Also propose touching segments merged (px).")
     min_segment_px: int = Field(6, ge=1, description="Least pixels of a segment (working res).")
 

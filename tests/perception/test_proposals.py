@@ -68,6 +68,16 @@ def test_depth_edges_mark_only_the_far_side():
     assert edges[:, 3].all() and not edges[:, 2].any()
 
 
+def test_depth_edges_cut_beside_a_hole_only_when_asked():
+    depth = np.full((5, 8), 1.0, np.float32)
+    depth[:, 6:] = 0.0  # no depth: a grazing side face, a shadow
+    depth[2, 2] = 0.0  # a speckle
+    assert not depth_edges(depth, 0.05, cut_at_holes=False).any()
+    cut = depth_edges(depth, 0.05)
+    assert cut[:, 5].all() and cut[1, 2] and cut[2, 1] and cut[2, 3] and cut[3, 2]
+    assert cut.sum() == 5 + 4
+
+
 def _wedge(apex_nearer: bool, fold_along: str = "y") -> np.ndarray:
     """40x60 camera-frame points (m) of two planes meeting at 90 degrees along the line x = 0
     (a vertical fold) or y = 0 (a horizontal one, the grid transposed), 2 m away: their fold

@@ -20,7 +20,7 @@ from tools.config import (
     validated,
     with_overrides,
 )
-from tools.perception_stage import training_settings
+from tools.perception_stage import proposal_source, training_settings
 
 
 def _write(tmp_path: Path, text: str, name: str = "cfg.yaml") -> Path:
@@ -261,3 +261,11 @@ def test_sections_are_frozen():
 def test_the_configured_negatives_reach_the_trainer(negatives):
     config = with_overrides(load_config(None), "perception.embedding", negatives=negatives)
     assert training_settings(config.perception.embedding).negatives == negatives
+
+
+@pytest.mark.parametrize("cut", [True, False])
+def test_every_geometric_field_reaches_the_proposal_source(cut):
+    config = with_overrides(SsodConfig(), "perception.proposals.geometric", cut_at_holes=cut)
+    source = proposal_source(config.perception)
+    for name, value in config.perception.proposals.geometric.model_dump().items():
+        assert getattr(source, name) == (tuple(value) if isinstance(value, list) else value)
