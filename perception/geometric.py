@@ -207,12 +207,12 @@ def depth_edges(depth_m: np.ndarray, ratio: float, cut_at_holes: bool = True) ->
     one is cut: an object loses a ring wherever its depth runs out (a box's side face at a
     grazing angle, an occlusion shadow, a speckle), and a box near the size filter falls under
     it. Kept as the default because it measured better downstream (README, geometric)."""
+    jump_x, jump_y = np.diff(depth_m, axis=1), np.diff(depth_m, axis=0)
     if not cut_at_holes:
         known = depth_m > 0
-        jump_x = np.where(known[:, 1:] & known[:, :-1], np.diff(depth_m, axis=1), 0.0)
-        jump_y = np.where(known[1:] & known[:-1], np.diff(depth_m, axis=0), 0.0)
-        return far_sides(depth_m, jump_x, jump_y, ratio)
-    return far_sides(depth_m, np.diff(depth_m, axis=1), np.diff(depth_m, axis=0), ratio)
+        jump_x = np.where(known[:, 1:] & known[:, :-1], jump_x, 0.0)
+        jump_y = np.where(known[1:] & known[:-1], jump_y, 0.0)
+    return far_sides(depth_m, jump_x, jump_y, ratio)
 
 
 def far_sides(depth_m: np.ndarray, jump_x: np.ndarray, jump_y: np.ndarray, ratio: float):
