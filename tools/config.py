@@ -569,13 +569,16 @@ class FewshotConfig(Section):
     )
     untrained_shots: list[int] = Field(
         default_factory=lambda: [1, 5],
-        description="k of the nearest-neighbour baseline on the untrained embedder.",
+        description="k of the nearest-neighbour baseline on the untrained embedder (a subset of"
+        " shots; [] = none).",
     )
     supervised: bool = Field(
         True, description="Train the supervised baseline (the same network, labels, cross-entropy)."
     )
     supervised_shots: list[int] | None = Field(
-        None, description="k of the supervised baseline (null: every k of shots)."
+        None,
+        description="k of the supervised baseline (a non-empty subset of shots; null: every k of"
+        " shots).",
     )
     supervised_steps: int = Field(
         300, ge=1, description="Training steps of the supervised baseline."
@@ -630,8 +633,17 @@ class FewshotConfig(Section):
 
     @model_validator(mode="after")
     def _positive_shots(self) -> FewshotConfig:
-        if not self.shots or min(self.shots) < 1 or min(self.untrained_shots or [1]) < 1:
-            raise ValueError("shots and untrained_shots must be non-empty lists of k >= 1")
+        if not self.shots or self.shots[0] < 1:
+            raise ValueError("shots must be a non-empty list of k >= 1")
+        # The baselines are scored on the draws of shots' ks: a k outside shots would be
+        # silently skipped, so it is refused instead.
+        for name in ("untrained_shots", "supervised_shots"):
+            ks = getattr(self, name)
+            if ks is not None and not set(ks) <= set(self.shots):
+                raise ValueError(f"{name} {ks} must be a subset of shots {self.shots}")
+        if self.supervised_shots == []:
+            raise ValueError("supervised_shots must name at least one k (supervised: false"
+                             " turns the baseline off)")  # fmt: skip
         return self
 
 

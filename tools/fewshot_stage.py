@@ -164,7 +164,7 @@ def fewshot(
     }
     objects = np.flatnonzero(kind > 0)
     largest = cfg.shots[-1]
-    supervised_shots = cfg.supervised_shots or cfg.shots
+    supervised_shots = cfg.shots if cfg.supervised_shots is None else cfg.supervised_shots
     drawn = [draw_examples(kind[objects], cfg.shots, np.random.default_rng([cfg.seed, d]))
              for d in range(cfg.draws)]  # fmt: skip
     for k in cfg.shots:

@@ -151,15 +151,38 @@ def test_cross_field_checks(tmp_path):
 
 def test_few_shot_ks_resolve_sorted_and_once():
     fewshot = validated(
-        {"fewshot": {"shots": [5, 1, 5], "untrained_shots": [5, 1], "supervised_shots": [3, 3]}}
+        {"fewshot": {"shots": [5, 1, 5], "untrained_shots": [5, 1], "supervised_shots": [5, 5]}}
     ).fewshot
     assert (fewshot.shots, fewshot.untrained_shots, fewshot.supervised_shots) == (
         [1, 5],
         [1, 5],
-        [3],
+        [5],
     )
     assert validated({"fewshot": {"shots": [10, 1, 5, 3]}}) == validated({})
     assert validated({}).fewshot.supervised_shots is None
+
+
+@pytest.mark.parametrize(
+    ("fewshot", "problem"),
+    [
+        ({"shots": []}, r"shots must be a non-empty list of k >= 1"),
+        ({"shots": [0, 1]}, r"shots must be a non-empty list of k >= 1"),
+        (
+            {"untrained_shots": [2]},
+            r"untrained_shots \[2\] must be a subset of shots \[1, 3, 5, 10\]",
+        ),
+        (
+            {"shots": [1], "untrained_shots": [], "supervised_shots": [1, 5]},
+            r"supervised_shots \[1, 5\] must be a subset",
+        ),
+        ({"supervised_shots": []}, r"supervised_shots must name at least one k"),
+    ],
+)
+def test_few_shot_baselines_take_ks_the_draws_have(fewshot, problem):
+    # A baseline k outside shots was once skipped without a word.
+    with pytest.raises(InputError, match=problem):
+        validated({"fewshot": fewshot})
+    assert validated({"fewshot": {"untrained_shots": []}}).fewshot.untrained_shots == []
 
 
 def test_several_problems_report_the_first_and_count_the_rest():
