@@ -804,7 +804,9 @@ def first_problem(err: ValidationError, whole: str = "config") -> str:
     first = err.errors()[0]
     where = ".".join(str(p) for p in first["loc"]) or whole
     more = f" (and {err.error_count() - 1} more)" if err.error_count() > 1 else ""
-    return f"{where}: {first['msg']}{more}"
+    # pydantic prefixes a validator's own message with its exception's kind: not the user's news.
+    what = first["msg"].removeprefix("Value error, ")
+    return f"{where}: {what}{more}"
 
 
 def merged(base: dict, over: dict) -> dict:

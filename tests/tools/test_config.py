@@ -143,7 +143,7 @@ def test_wrong_choice_lists_the_allowed_values():
 
 
 def test_cross_field_checks(tmp_path):
-    with pytest.raises(InputError, match=r"synth: .*rooms_min \(3\) exceeds rooms_max \(2\)"):
+    with pytest.raises(InputError, match=r"synth: rooms_min \(3\) exceeds rooms_max \(2\)$"):
         validated({"synth": {"rooms_min": 3, "rooms_max": 2}})
     with pytest.raises(InputError, match="unknown camera model 'FISHEYE9'"):
         validated({"synth": {"camera": {"model": "FISHEYE9"}}})
@@ -165,8 +165,8 @@ def test_few_shot_ks_resolve_sorted_and_once():
 @pytest.mark.parametrize(
     ("fewshot", "problem"),
     [
-        ({"shots": []}, r"shots must be a non-empty list of k >= 1"),
-        ({"shots": [0, 1]}, r"shots must be a non-empty list of k >= 1"),
+        ({"shots": []}, r": fewshot: shots must be a non-empty list of k >= 1"),
+        ({"shots": [0, 1]}, r": fewshot: shots must be a non-empty list of k >= 1"),
         (
             {"untrained_shots": [2]},
             r"untrained_shots \[2\] must be a subset of shots \[1, 3, 5, 10\]",
