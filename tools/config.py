@@ -632,7 +632,7 @@ class FewshotConfig(Section):
         return None if ks is None else sorted(set(ks))
 
     @model_validator(mode="after")
-    def _positive_shots(self) -> FewshotConfig:
+    def _consistent_shots(self) -> FewshotConfig:
         if not self.shots or self.shots[0] < 1:
             raise ValueError("shots must be a non-empty list of k >= 1")
         # The baselines are scored on the draws of shots' ks: a k outside shots would be
