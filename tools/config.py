@@ -804,8 +804,8 @@ def first_problem(err: ValidationError, whole: str = "config") -> str:
     first = err.errors()[0]
     where = ".".join(str(p) for p in first["loc"]) or whole
     more = f" (and {err.error_count() - 1} more)" if err.error_count() > 1 else ""
-    # pydantic prefixes a validator's own message with its exception's kind: not the user's news.
-    what = first["msg"].removeprefix("Value error, ")
+    # A validator's own ValueError: its message as raised, without pydantic's "Value error, ".
+    what = str(first["ctx"]["error"]) if first["type"] == "value_error" else first["msg"]
     return f"{where}: {what}{more}"
 
 
