@@ -41,3 +41,66 @@ def split_by_place(labels: np.ndarray, centres_m: np.ndarray, radius_m: float) -
         out[ids] = pieces + component
         pieces += int(component.max()) + 1
     return out
+
+
+def joined_fragments(
+    labels: np.ndarray,
+    vectors: np.ndarray,
+    centres_m: np.ndarray,
+    min_members: int,
+    radius_m: float,
+    max_distance: float,
+) -> np.ndarray:
+    """(N,) labels with the fragments of ``labels`` (clusters of fewer than ``min_members``,
+    which the least cluster size would drop) joined where they stand in one place and look
+    alike: a fragment's place is the median of its members' ``centres_m`` (N, 3; NaN rows
+    left out, a fragment with none never joins), its look the mean of their ``vectors``
+    (N, D); two fragments join when their places lie within ``radius_m`` and their looks
+    within ``max_distance``, in chains. A joined fragment takes its lowest label; clusters
+    of ``min_members`` or more are left as they are.
+
+    A small bandwidth keeps look-alikes apart but cuts an object seen from many sides into
+    fragments too small to keep; the place tells the pieces of one object from look-alikes
+    elsewhere. Joining fragments to a kept cluster too (tried on tuning worlds) let an
+    object's neighbour into it."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+    from scipy.spatial import cKDTree
+
+    labels = np.asarray(labels)
+    ids, inverse, sizes = np.unique(labels[labels >= 0], return_inverse=True, return_counts=True)
+    fragments = np.flatnonzero(sizes < min_members)
+    if len(fragments) < 2:
+        return labels.copy()
+    member = np.flatnonzero(labels >= 0)
+    groups = np.split(member[np.argsort(inverse, kind="stable")], np.cumsum(sizes)[:-1])
+    places, looks = _places_and_looks(
+        [groups[f] for f in fragments], np.asarray(centres_m, np.float64), np.asarray(vectors)
+    )
+    placed = np.flatnonzero(np.isfinite(places).all(axis=1))
+    near = cKDTree(places[placed]).query_pairs(radius_m, output_type="ndarray")
+    a, b = placed[near[:, 0]], placed[near[:, 1]]
+    alike = np.linalg.norm(looks[a] - looks[b], axis=1) <= max_distance
+    graph = coo_matrix(
+        (np.ones(int(alike.sum())), (a[alike], b[alike])), shape=(len(fragments),) * 2
+    )
+    _, component = connected_components(graph, directed=False)
+    first = np.full(component.max() + 1, np.iinfo(np.int64).max)
+    np.minimum.at(first, component, ids[fragments])
+    new_id = ids.copy()
+    new_id[fragments] = first[component]
+    out = labels.copy()
+    out[member] = new_id[inverse]
+    return out
+
+
+def _places_and_looks(groups: list[np.ndarray], centres_m: np.ndarray, vectors: np.ndarray):
+    """(G, 3) median centre (NaN: none) and (G, D) mean vector of each group of proposal ids."""
+    places = np.full((len(groups), 3), np.nan)
+    looks = np.zeros((len(groups), vectors.shape[1]))
+    for k, ids in enumerate(groups):
+        looks[k] = vectors[ids].mean(axis=0)
+        centres = centres_m[ids][np.isfinite(centres_m[ids]).all(axis=1)]
+        if len(centres):
+            places[k] = np.median(centres, axis=0)
+    return places, looks

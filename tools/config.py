@@ -536,6 +536,19 @@ class DiscoveryConfig(Section):
         " trajectory.tum, else the sequence's) lie within this of one another (m), in a chain,"
         " stay together; 0 = appearance alone, as the paper. Chosen on tuning worlds 13 and 14.",
     )
+    fragment_radius_m: float = Field(
+        0.2,
+        ge=0,
+        description="Join the fragments of one object before the least cluster size drops them:"
+        " clusters under min_members (once split by place) whose places (their members' median"
+        " centre) lie within this of each other (m) and whose mean embeddings lie within"
+        " fragment_bandwidths; 0 = off. Needs the places (place_radius_m > 0; README).",
+    )
+    fragment_bandwidths: float = Field(
+        2.0,
+        gt=0,
+        description="Fragments join whose mean embeddings lie within this many bandwidths.",
+    )
     place_depth_width: int = Field(
         160, ge=16, le=4096, description="Depth is downscaled to this width for the places (px)."
     )

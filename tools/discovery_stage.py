@@ -26,7 +26,7 @@ import numpy as np
 
 from discovery.evaluation import discovery_scores
 from discovery.meanshift import MeanShift, drop_small
-from discovery.places import split_by_place
+from discovery.places import joined_fragments, split_by_place
 from mapping import imageio
 from mapping.errors import InputError
 from mapping.geometry import transform_points
@@ -71,6 +71,7 @@ def discover(
         "bandwidth": bandwidth,
         "objects_only": cfg.objects_only,
         "place_radius_m": cfg.place_radius_m if centres is not None else 0.0,
+        "fragment_radius_m": cfg.fragment_radius_m if centres is not None else 0.0,
         "clusters": int(labels.max() + 1) if len(labels) else 0,
         "clustered": int((labels >= 0).sum()),
         "proposals": len(table),
@@ -150,7 +151,8 @@ def cluster_labels(
     centres_m: np.ndarray | None = None,
 ) -> np.ndarray:
     """(N,) cluster of each embedding (of the ``chosen`` ones; the rest -1), split by the
-    places ``centres_m`` (N, 3) when given, clusters under ``min_members`` dropped (-1)."""
+    places ``centres_m`` (N, 3) when given and their fragments of one place joined, clusters
+    under ``min_members`` dropped (-1)."""
     labels = np.full(len(vectors), -1, np.int64)
     chosen = np.ones(len(vectors), bool) if chosen is None else chosen
     if not chosen.any():
@@ -159,6 +161,11 @@ def cluster_labels(
     labels[chosen] = shift.fit(vectors[chosen]).labels
     if centres_m is not None:
         labels = split_by_place(labels, centres_m, cfg.place_radius_m)
+        if cfg.fragment_radius_m > 0:
+            alike = cfg.fragment_bandwidths * bandwidth
+            labels = joined_fragments(
+                labels, vectors, centres_m, cfg.min_members, cfg.fragment_radius_m, alike
+            )
     return drop_small(labels, cfg.min_members)
 
 

@@ -290,18 +290,30 @@ def test_look_alikes_standing_apart_are_discovered_as_separate_objects(discovere
     shutil.copytree(root / "g1", run)
     vectors = np.load(run / "embeddings.npy")
     np.save(run / "embeddings.npy", np.tile(vectors[:1], (len(vectors), 1)))
-    config = _with_discovery(tmp_path, place_radius_m=0.1, bandwidth=0.5)
+    # Fragments of places 0.1 m apart would join again at the default 0.2 m.
+    config = _with_discovery(tmp_path, place_radius_m=0.1, bandwidth=0.5, fragment_radius_m=0)
     seq = run_sequence(run, config)
     table = ProposalTable.read(run / "proposals.csv", len(seq))
     places = proposal_places(run, seq, table, config.discovery)
     expected = split_by_place(np.zeros(len(table), int), places, 0.1)
-    assert discover(run, config)["clusters"] > 1
+    metrics = discover(run, config)
+    assert metrics["clusters"] > 1 and metrics["fragment_radius_m"] == 0
     found = read_cluster_labels(run / "clusters.json", len(table))
     for c in range(found.max() + 1):  # each cluster is one whole place
         assert len(np.unique(expected[found == c])) == 1
         assert (found[expected == expected[found == c][0]] == c).all()
     appearance_only = _with_discovery(tmp_path, place_radius_m=0, bandwidth=0.5)
     assert discover(run, appearance_only)["clusters"] == 1
+    # Joined, a cluster is one kept place or whole places too small to keep alone.
+    joining = _with_discovery(tmp_path, place_radius_m=0.1, bandwidth=0.5, fragment_radius_m=0.3)
+    assert discover(run, joining)["fragment_radius_m"] == 0.3
+    joined = read_cluster_labels(run / "clusters.json", len(table))
+    sizes = np.bincount(expected)
+    for c in range(joined.max() + 1):
+        pieces = np.unique(expected[joined == c])
+        assert len(pieces) == 1 or (sizes[pieces] < joining.discovery.min_members).all()
+        assert all((joined[expected == p] == c).all() for p in pieces)
+    assert (joined >= 0).sum() > (found >= 0).sum()  # some places too small alone were kept
 
 
 def _with_discovery(folder, **fields):
