@@ -85,10 +85,10 @@ def joined_fragments(
         (np.ones(int(alike.sum())), (a[alike], b[alike])), shape=(len(fragments),) * 2
     )
     _, component = connected_components(graph, directed=False)
-    first = np.full(component.max() + 1, np.iinfo(np.int64).max)
-    np.minimum.at(first, component, ids[fragments])
+    # ids and fragments ascend, so a component's first fragment holds its lowest label.
+    _, first = np.unique(component, return_index=True)
     new_id = ids.copy()
-    new_id[fragments] = first[component]
+    new_id[fragments] = ids[fragments[first[component]]]
     out = labels.copy()
     out[member] = new_id[inverse]
     return out
