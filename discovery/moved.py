@@ -11,13 +11,14 @@ Matching alone reads a look-alike elsewhere, or an object scan B did not discove
 Scan B's depth settles it: an object of A whose points B's frames still see where they were
 (``place_evidence``) has stayed, whatever the match said (``stayed_in_place``), unless
 something unlike it stands there now: an object of B (``taken_places``, within the stay
-radius: homes swap objects between places), or, where B never discovered the newcomer, B's
-proposals over the place, whose embeddings lie far from A's object (``looks_unlike``).
+radius or on most of its points: homes swap objects between places), or, where B never
+discovered the newcomer, B's proposals over the place, whose embeddings lie far from A's
+object (``looks_unlike``).
 """
 
 from __future__ import annotations
 
-from collections.abc import Iterable
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -124,15 +125,49 @@ def taken_places(
     centroids_b_in_a_m: np.ndarray,
     radius_m: float,
     max_embedding_distance: float,
+    points_a_m: Sequence[np.ndarray] | None = None,
+    points_b_in_a_m: Sequence[np.ndarray] | None = None,
+    tolerance_m: float = 0.04,
+    share: float = 0.5,
 ) -> set[int]:
-    """Indices of A's objects with an object of B within ``radius_m`` of their centroid whose
-    embedding lies farther than ``max_embedding_distance`` from theirs: another object holds
-    the place, so depth found there says nothing of A's."""
+    """Indices of A's objects whose place an object of B holds, one whose embedding lies
+    farther than ``max_embedding_distance`` from theirs: its centroid within ``radius_m`` of
+    theirs or, given both scans' object points (by index, B's in A's frame), at least
+    ``share`` of their points within ``tolerance_m`` of its points (a newcomer of another size
+    has its centroid elsewhere, its surface where theirs was). Depth found there then says
+    nothing of A's object."""
     if not len(embeddings_a) or not len(embeddings_b):
         return set()
     emb, apart = _distances(embeddings_a, centroids_a_m, embeddings_b, centroids_b_in_a_m)
-    taken = (apart <= radius_m) & (emb > max_embedding_distance)
-    return {int(i) for i in np.flatnonzero(taken.any(axis=1))}
+    unlike = emb > max_embedding_distance
+    taken = set(np.flatnonzero(((apart <= radius_m) & unlike).any(axis=1)).tolist())
+    if points_a_m is None or points_b_in_a_m is None:
+        return taken
+    from scipy.spatial import cKDTree
+
+    trees: dict[int, cKDTree] = {}
+    for i, j in zip(*np.nonzero(unlike & _boxes_meet(points_a_m, points_b_in_a_m, tolerance_m))):
+        if i in taken:
+            continue
+        tree = trees.setdefault(j, cKDTree(points_b_in_a_m[j]))
+        gaps, _ = tree.query(points_a_m[i], distance_upper_bound=tolerance_m)
+        if np.isfinite(gaps).mean() >= share:
+            taken.add(int(i))
+    return taken
+
+
+def _boxes_meet(points_a: Sequence[np.ndarray], points_b: Sequence[np.ndarray], gap_m: float):
+    """(na, nb) bool: whether the two point sets' axis-aligned boxes come within ``gap_m``
+    (empty sets meet nothing)."""
+
+    def bounds(points):
+        lo = np.array([p.min(axis=0) if len(p) else np.full(3, np.inf) for p in points])
+        hi = np.array([p.max(axis=0) if len(p) else np.full(3, -np.inf) for p in points])
+        return lo.reshape(-1, 3), hi.reshape(-1, 3)
+
+    (lo_a, hi_a), (lo_b, hi_b) = bounds(points_a), bounds(points_b)
+    apart = (lo_a[:, None] > hi_b[None] + gap_m) | (lo_b[None] > hi_a[:, None] + gap_m)
+    return ~apart.any(axis=2)
 
 
 def _distances(emb_a, cen_a, emb_b, cen_b) -> tuple[np.ndarray, np.ndarray]:

@@ -426,8 +426,10 @@ def moved(run_a: Path, run_b: Path, config: SsodConfig) -> dict:
     points_a = {n: _object_points(run_a, o) for n, o in enumerate(a["objects"])}
     evidence = {}
     if cfg.moved_place_share > 0:
+        points_b = [transform_points(T_A_B, _object_points(run_b, o)) for o in b["objects"]]
         taken = taken_places(emb[0], cen_a, emb[1], cen_b, cfg.moved_stay_radius_m,
-                             cfg.moved_max_embedding_distance)  # fmt: skip
+                             cfg.moved_max_embedding_distance, list(points_a.values()), points_b,
+                             cfg.moved_place_tolerance_m, cfg.moved_place_share)  # fmt: skip
         asked = [c.a for c in found if c.status in ("moved", "missing") and c.a not in taken]
         evidence = place_evidences(run_b, points_a, asked, T_A_B, config, emb[0])
         found = stayed_in_place(found, evidence, cfg.moved_place_share, cfg.moved_place_least,

@@ -94,6 +94,27 @@ def test_a_place_an_unlike_object_holds_is_taken():
     assert taken_places(emb_a, cen_a, emb_b, cen_b + [0.2, 0, 0], 0.1, 0.8) == set()
 
 
+def test_a_place_a_larger_unlike_object_covers_is_taken_by_its_points():
+    rng = np.random.default_rng(2)
+    emb_a = _unit(rng, 1)
+    grid = np.stack(np.meshgrid(np.linspace(0, 0.1, 11), np.linspace(0, 0.1, 11)), -1)
+    points_a = [np.c_[grid.reshape(-1, 2), np.full(121, 2.0)]]  # a 10 cm face 2 m off
+    wide = np.stack(np.meshgrid(np.linspace(0, 0.4, 41), np.linspace(0, 0.1, 11)), -1)
+    face_b = np.c_[wide.reshape(-1, 2), np.full(451, 2.01)]  # 40 cm wide, over A's face
+    cen_a, cen_b = points_a[0].mean(axis=0)[None], face_b.mean(axis=0)[None]
+    assert np.linalg.norm(cen_a - cen_b) > 0.1  # its centroid lies outside the stay radius
+
+    def taken(emb_b, points_b):
+        return taken_places(emb_a, cen_a, emb_b, cen_b, 0.1, 0.8, points_a, points_b, 0.04, 0.5)
+
+    assert taken_places(emb_a, cen_a, -emb_a, cen_b, 0.1, 0.8) == set()
+    assert taken(-emb_a, [face_b]) == {0}
+    assert taken(emb_a, [face_b]) == set()  # alike: A's object itself, matching decides
+    assert taken(-emb_a, [face_b + [0, 0, 0.1]]) == set()  # 10 cm behind A's face
+    assert taken(-emb_a, [face_b[face_b[:, 0] > 0.12]]) == set()  # beside it: under half
+    assert taken(-emb_a, [np.empty((0, 3))]) == set()
+
+
 def test_a_place_still_filled_by_something_unlike_the_object_is_no_stay():
     found = [Change(0, 1, "moved", 0.6), Change(1, None, "missing", None),
              Change(2, None, "missing", None)]  # fmt: skip
