@@ -4,9 +4,11 @@
   proposal takes the label of its nearest labelled embedding, scored ``2.0 - distance`` (unit
   vectors lie at most 2 apart, so the score is positive and falls with distance).
 - SSOD-Cluster: whole clusters are named (``oracle_names`` stands in for the person in
-  benchmarks); a classifier head over the embeddings, with a background class, is fitted on the
-  named clusters' proposals. ``LinearHead`` is that head: multinomial logistic regression
-  (scikit-learn's), kept as plain arrays so a detector file holds it without pickling.
+  benchmarks); a classifier over the embeddings, with a background class, learns from the named
+  clusters' proposals. By default ``NearestExamples`` over every named member and background
+  proposal (a query nearest a background example is ranked below every query nearest an
+  object's); ``LinearHead`` the parametric alternative: multinomial logistic regression
+  (scikit-learn's). Both are plain arrays, so a detector file holds them without pickling.
 """
 
 from __future__ import annotations
@@ -51,14 +53,25 @@ def nearest_example(
 
 @dataclass(frozen=True, eq=False)
 class NearestExamples:
-    """SSOD-Dist's classifier: ``vectors`` (M, D) labelled embeddings, ``labels`` (M,) ids."""
+    """SSOD-Dist's classifier: ``vectors`` (M, D) labelled embeddings, ``labels`` (M,) ids;
+    examples labelled ``BACKGROUND`` (SSOD-Cluster's) stand for "no object"."""
 
     vectors: np.ndarray
     labels: np.ndarray
 
     def classify(self, vectors: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(labels (N,), scores (N,)): the nearest example's label and ``2 - distance``."""
-        return nearest_example(vectors, self.vectors, self.labels)
+        """(labels (N,), scores (N,)): the nearest object example's label and ``2 - distance``,
+        less 2 where a background example lies nearer still (scores then fall in [-2, 0)).
+
+        A query nearer background keeps its object label, ranked below every query nearer an
+        object, rather than being dropped: AP reads the ranking, and dropping it costs the
+        objects a background example happens to lie near their recall."""
+        objects = np.asarray(self.labels) != BACKGROUND
+        labels, scores = nearest_example(vectors, self.vectors[objects], self.labels[objects])
+        if objects.all() or not objects.any():
+            return labels, scores
+        _, background = nearest_example(vectors, self.vectors[~objects], self.labels[~objects])
+        return labels, np.where(background > scores, scores - 2.0, scores).astype(np.float32)
 
 
 @dataclass(frozen=True, eq=False)

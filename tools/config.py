@@ -610,12 +610,15 @@ class FewshotConfig(Section):
         description="SSOD-Cluster: a proposal outside the named clusters is background when it"
         " overlaps no named proposal of its frame above this IoU.",
     )
-    cluster_detector: Literal["head", "prototypes", "frcnn"] = Field(
-        "head",
-        description="SSOD-Cluster's detector: head (a classifier over the proposals' embeddings,"
-        " background a class), prototypes (the nearest named cluster's mean embedding, score 2 -"
-        " distance, no background class) or frcnn (Faster R-CNN's RPN and box head fine-tuned on"
-        " the named clusters' boxes, as the paper; needs frcnn_weights).",
+    cluster_detector: Literal["members", "head", "prototypes", "frcnn"] = Field(
+        "members",
+        description="SSOD-Cluster's detector: members (a proposal takes its nearest named"
+        " cluster member's class, score 2 - distance, less 2 where a background proposal lies"
+        " nearer: background a class), head (logistic regression over the proposals'"
+        " embeddings, background a class), prototypes (the nearest named cluster's mean"
+        " embedding, score 2 - distance, no background class) or frcnn (Faster R-CNN's RPN"
+        " and box head fine-tuned on the named clusters' boxes, as the paper; needs"
+        " frcnn_weights).",
     )
     supervised_frcnn: bool = Field(
         False,

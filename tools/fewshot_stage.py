@@ -17,9 +17,10 @@ Methods: ``ssod_dist`` (k labelled boxes per instance, nearest labelled embeddin
 2 - distance), ``baseline.untrained`` (the same on the untrained embedder),
 ``baseline.supervised`` (the same network trained on the k boxes with labels), with
 ``fewshot.supervised_frcnn`` ``baseline.supervised_frcnn`` (Faster R-CNN fine-tuned on the k
-boxes), and ``ssod_cluster`` (named clusters of the training run: a classifier head over
-embeddings, with ``fewshot.cluster_detector: prototypes`` the nearest named cluster's mean
-embedding, or with ``frcnn`` Faster R-CNN fine-tuned on their boxes).
+boxes), and ``ssod_cluster`` (named clusters of the training run: the nearest named member's class,
+background members a class; with ``fewshot.cluster_detector: head`` a logistic-regression head
+over embeddings, ``prototypes`` the nearest named cluster's mean embedding, or ``frcnn`` Faster
+R-CNN fine-tuned on their boxes).
 mAP is AP at IoU 0.5 per instance (pycocotools), averaged over instances, then over the draws.
 Beside each method's mAP over every evaluated instance, ``ssod_cluster`` and ``ssod_dist`` give
 it over the discoverable ones (``map50_discoverable``; ``ssod_cluster.discoverable`` counts
@@ -212,11 +213,11 @@ def fewshot(
             )  # fmt: skip
             found = scan_detections(classifier, test_seq, device)
         else:
-            classifier = (
-                cluster_prototypes(train_run, train_table, cluster["target"])
-                if cfg.cluster_detector == "prototypes"
-                else cluster_head(train_run, train_table, cluster["target"], cfg)
-            )
+            if cfg.cluster_detector == "head":
+                classifier = cluster_head(train_run, train_table, cluster["target"], cfg)
+            else:
+                build = cluster_members if cfg.cluster_detector == "members" else cluster_prototypes
+                classifier = build(train_run, train_table, cluster["target"])
             found = classifier.classify(vectors["trained"][0])
         cluster["ap"] = scored("ssod_cluster", found)
         save_detector(out / "detector_cluster.pt", model, saved, config, classifier,
@@ -357,8 +358,20 @@ def ssod_cluster(run: Path, seq: Sequence, table: ProposalTable, labels: Path | 
     return result
 
 
+def cluster_members(run: Path, table: ProposalTable, target: np.ndarray) -> NearestExamples:
+    """SSOD-Cluster's default detector: every named member and background proposal of
+    ``ssod_cluster``'s targets an example, a proposal taking its nearest named member's class
+    (``NearestExamples``: ranked last where a background example lies nearer). Clusters the
+    place split and the fragments' join made of several looks are several modes of one class,
+    which no linear boundary of ``cluster_head`` follows: on fourteen tuning runs 0.336 ->
+    0.366 mAP, 13 of them better (README, SSOD-Cluster)."""
+    vectors = read_embeddings(run / EMBEDDINGS, len(table))
+    rows = np.flatnonzero(target >= 0)
+    return NearestExamples(vectors[rows], target[rows])
+
+
 def cluster_head(run: Path, table: ProposalTable, target: np.ndarray, cfg) -> LinearHead:
-    """SSOD-Cluster's default detector: a classifier over the run's proposal embeddings,
+    """SSOD-Cluster's parametric detector: a classifier over the run's proposal embeddings,
     trained on ``ssod_cluster``'s targets (background a class)."""
     vectors = read_embeddings(run / EMBEDDINGS, len(table))
     rows = np.flatnonzero(target >= 0)

@@ -102,6 +102,25 @@ def test_head_separates_named_objects_from_background():
     assert _map(images, frame, boxes, (labels, scores), named) == pytest.approx(1.0)
 
 
+def test_nearest_members_rank_queries_nearer_background_last():
+    rng = np.random.default_rng(4)
+    images, frame, boxes, truth, vectors, named = _world(rng, instances=4)
+    members = NearestExamples(vectors, truth)  # background proposals are examples too
+    labels, scores = members.classify(vectors)
+    assert (labels > 0).all()  # every query keeps an object's label
+    assert (labels[truth > 0] == truth[truth > 0]).all()
+    assert scores[truth > 0].min() > 0 > scores[truth == 0].max()
+    assert _map(images, frame, boxes, (labels, scores), named) == pytest.approx(1.0)
+    # A query between: nearer background it falls below every query nearer an object.
+    objects = NearestExamples(np.array([[1.0, 0.0], [0.0, 1.0]]), np.array([7, BACKGROUND]))
+    labels, scores = objects.classify(np.array([[1.0, 0.1], [0.1, 1.0], [0.0, -1.0]]))
+    assert labels.tolist() == [7, 7, 7]
+    np.testing.assert_allclose(scores[:2], [2 - 0.1, 2 - np.hypot(1.0, 0.9) - 2], rtol=1e-6)
+    assert scores[2] == pytest.approx(2 - np.sqrt(2))  # far from both, but nearer the object
+    only = NearestExamples(np.array([[1.0, 0.0]]), np.array([7]))
+    assert only.classify(np.array([[0.0, 1.0]]))[1][0] == pytest.approx(2 - np.sqrt(2))
+
+
 def test_two_class_head_keeps_both_rows():
     x = np.array([[1.0, 0.0]] * 5 + [[0.0, 1.0]] * 5)
     head = fit_head(x, np.array([5] * 5 + [0] * 5))

@@ -339,6 +339,46 @@ def test_a_run_without_poses_is_clustered_by_appearance_alone_with_a_warning(tmp
     assert proposal_places(tmp_path, unposed, None, off) is None  # no poses asked for
 
 
+def test_the_default_cluster_detector_holds_every_named_member_and_background(discovered):
+    from discovery.fewshot import BACKGROUND, NearestExamples
+
+    root, cfg, _ = discovered
+    cluster = json.loads((root / "g2" / "metrics.json").read_text())["ssod_cluster"]
+    assert cluster["detector"] == "members"
+    _, classifier, _ = load_detector(root / "g2" / "fewshot" / "detector_cluster.pt")
+    assert isinstance(classifier, NearestExamples)
+    config = load_config(cfg)
+    seq = run_sequence(root / "g1", config)
+    table = ProposalTable.read(root / "g1" / "proposals.csv", len(seq))
+    target = ssod_cluster(root / "g1", seq, table, None, config.fewshot)["target"]
+    rows = target >= 0
+    assert BACKGROUND in target[rows] and (target > 0).any()
+    assert classifier.labels.tolist() == target[rows].tolist()
+    vectors = np.load(root / "g1" / "embeddings.npy")
+    np.testing.assert_allclose(classifier.vectors, vectors[rows], rtol=1e-6)
+
+
+def test_the_head_detector_is_saved_and_applied(ssod, discovered, perception_world, tmp_path):
+    from discovery.fewshot import BACKGROUND, LinearHead
+
+    root, _, _ = discovered
+    cfg = tmp_path / "head.yaml"
+    cfg.write_text(QUICK.replace("fewshot: {", "fewshot: {cluster_detector: head, "))
+    for name in ("g1", "g2"):
+        shutil.copytree(root / name, tmp_path / name)
+    code, _, err = ssod("-c", cfg, "fewshot", tmp_path / "g1", tmp_path / "g2")
+    assert code == 0, err
+    cluster = json.loads((tmp_path / "g2" / "metrics.json").read_text())["ssod_cluster"]
+    assert cluster["detector"] == "head" and 0.0 <= cluster["map50"] <= 1.0
+    model = tmp_path / "g2" / "fewshot" / "detector_cluster.pt"
+    _, classifier, _ = load_detector(model)
+    assert isinstance(classifier, LinearHead) and BACKGROUND in classifier.classes.tolist()
+    out = tmp_path / "det"
+    code, _, err = ssod("-c", cfg, "detect", model, perception_world / "grid_2", "--out", out)
+    assert code == 0, err
+    assert json.loads((out / "detections.json").read_text())
+
+
 def test_the_prototype_detector_holds_one_unit_mean_per_named_instance(ssod, discovered, tmp_path):
     root, _, _ = discovered
     cfg = tmp_path / "proto.yaml"
@@ -390,4 +430,4 @@ def test_fewshot_gives_each_draw_nested_examples_over_k(discovered, tmp_path, mo
     # per k (1, 2) and draw (0, 1): SSOD-Dist's examples, then the untrained network's
     (d0, u0), (d1, u1), (e0, v0), (e1, v1) = zip(made[0:8:2], made[1:8:2])
     assert d0 <= e0 and d1 <= e1 and u0 <= v0 and u1 <= v1
-    assert len(e0) > len(d0) and len(made) == 8
+    assert len(e0) > len(d0) and len(made) == 9  # the ninth: SSOD-Cluster's named members
