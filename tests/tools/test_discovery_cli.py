@@ -358,18 +358,25 @@ def test_the_default_cluster_detector_holds_every_named_member_and_background(di
     np.testing.assert_allclose(classifier.vectors, vectors[rows], rtol=1e-6)
 
 
+def _fewshot_with_detector(ssod, discovered, folder, detector: str):
+    """(config path, ssod_cluster metrics) of ``ssod fewshot`` on copies of the discovered runs
+    in ``folder`` with ``fewshot.cluster_detector: detector``."""
+    root, _, _ = discovered
+    cfg = folder / f"{detector}.yaml"
+    cfg.write_text(QUICK.replace("fewshot: {", f"fewshot: {{cluster_detector: {detector}, "))
+    for name in ("g1", "g2"):
+        shutil.copytree(root / name, folder / name)
+    code, _, err = ssod("-c", cfg, "fewshot", folder / "g1", folder / "g2")
+    assert code == 0, err
+    cluster = json.loads((folder / "g2" / "metrics.json").read_text())["ssod_cluster"]
+    assert cluster["detector"] == detector and 0.0 <= cluster["map50"] <= 1.0
+    return cfg, cluster
+
+
 def test_the_head_detector_is_saved_and_applied(ssod, discovered, perception_world, tmp_path):
     from discovery.fewshot import BACKGROUND, LinearHead
 
-    root, _, _ = discovered
-    cfg = tmp_path / "head.yaml"
-    cfg.write_text(QUICK.replace("fewshot: {", "fewshot: {cluster_detector: head, "))
-    for name in ("g1", "g2"):
-        shutil.copytree(root / name, tmp_path / name)
-    code, _, err = ssod("-c", cfg, "fewshot", tmp_path / "g1", tmp_path / "g2")
-    assert code == 0, err
-    cluster = json.loads((tmp_path / "g2" / "metrics.json").read_text())["ssod_cluster"]
-    assert cluster["detector"] == "head" and 0.0 <= cluster["map50"] <= 1.0
+    cfg, _ = _fewshot_with_detector(ssod, discovered, tmp_path, "head")
     model = tmp_path / "g2" / "fewshot" / "detector_cluster.pt"
     _, classifier, _ = load_detector(model)
     assert isinstance(classifier, LinearHead) and BACKGROUND in classifier.classes.tolist()
@@ -380,15 +387,7 @@ def test_the_head_detector_is_saved_and_applied(ssod, discovered, perception_wor
 
 
 def test_the_prototype_detector_holds_one_unit_mean_per_named_instance(ssod, discovered, tmp_path):
-    root, _, _ = discovered
-    cfg = tmp_path / "proto.yaml"
-    cfg.write_text(QUICK.replace("fewshot: {", "fewshot: {cluster_detector: prototypes, "))
-    for name in ("g1", "g2"):
-        shutil.copytree(root / name, tmp_path / name)
-    code, _, err = ssod("-c", cfg, "fewshot", tmp_path / "g1", tmp_path / "g2")
-    assert code == 0, err
-    cluster = json.loads((tmp_path / "g2" / "metrics.json").read_text())["ssod_cluster"]
-    assert cluster["detector"] == "prototypes" and 0.0 <= cluster["map50"] <= 1.0
+    cfg, cluster = _fewshot_with_detector(ssod, discovered, tmp_path, "prototypes")
     _, classifier, _ = load_detector(tmp_path / "g2" / "fewshot" / "detector_cluster.pt")
     assert len(classifier.labels) == len(set(classifier.labels)) <= cluster["named"]
     np.testing.assert_allclose(np.linalg.norm(classifier.vectors, axis=1), 1.0, rtol=1e-5)
