@@ -213,11 +213,7 @@ def fewshot(
             )  # fmt: skip
             found = scan_detections(classifier, test_seq, device)
         else:
-            if cfg.cluster_detector == "head":
-                classifier = cluster_head(train_run, train_table, cluster["target"], cfg)
-            else:
-                build = cluster_members if cfg.cluster_detector == "members" else cluster_prototypes
-                classifier = build(train_run, train_table, cluster["target"])
+            classifier = cluster_classifier(train_run, train_table, cluster["target"], cfg)
             found = classifier.classify(vectors["trained"][0])
         cluster["ap"] = scored("ssod_cluster", found)
         save_detector(out / "detector_cluster.pt", model, saved, config, classifier,
@@ -358,35 +354,32 @@ def ssod_cluster(run: Path, seq: Sequence, table: ProposalTable, labels: Path | 
     return result
 
 
-def cluster_members(run: Path, table: ProposalTable, target: np.ndarray) -> NearestExamples:
-    """SSOD-Cluster's default detector: every named member and background proposal of
-    ``ssod_cluster``'s targets an example, a proposal taking its nearest named member's class
-    (``NearestExamples``: ranked last where a background example lies nearer). Clusters the
-    place split and the fragments' join made of several looks are several modes of one class,
-    which no linear boundary of ``cluster_head`` follows: on fourteen tuning runs 0.336 ->
-    0.366 mAP, 13 of them better (README, SSOD-Cluster)."""
+def cluster_classifier(
+    run: Path, table: ProposalTable, target: np.ndarray, cfg
+) -> NearestExamples | LinearHead:
+    """SSOD-Cluster's detector over the run's proposal embeddings and ``ssod_cluster``'s
+    ``target``, by ``cfg.cluster_detector``:
+
+    - ``members`` (the default): every named member and background proposal an example, a
+      proposal taking its nearest named member's class (``NearestExamples``: ranked last where
+      a background example lies nearer). Clusters the place split and the fragments' join made
+      of several looks are several modes of one class, which no linear boundary follows: on
+      fourteen tuning runs 0.336 -> 0.366 mAP against ``head``, 13 of them better (README,
+      SSOD-Cluster);
+    - ``head``: a logistic-regression classifier on the same examples (background a class);
+    - ``prototypes``: each named class's members' mean embedding, made unit length, as its one
+      example. No background class: on the tuning worlds background's examples, taking the
+      label, took true objects' detections."""
     vectors = read_embeddings(run / EMBEDDINGS, len(table))
+    if cfg.cluster_detector == "prototypes":
+        classes = np.unique(target[target > 0])
+        means = np.stack([vectors[target == c].mean(axis=0) for c in classes])
+        means /= np.linalg.norm(means, axis=1, keepdims=True)
+        return NearestExamples(means.astype(np.float32), classes.astype(np.int64))
     rows = np.flatnonzero(target >= 0)
+    if cfg.cluster_detector == "head":
+        return fit_head(vectors[rows], target[rows], cfg.seed, cfg.head_c)
     return NearestExamples(vectors[rows], target[rows])
-
-
-def cluster_head(run: Path, table: ProposalTable, target: np.ndarray, cfg) -> LinearHead:
-    """SSOD-Cluster's parametric detector: a classifier over the run's proposal embeddings,
-    trained on ``ssod_cluster``'s targets (background a class)."""
-    vectors = read_embeddings(run / EMBEDDINGS, len(table))
-    rows = np.flatnonzero(target >= 0)
-    return fit_head(vectors[rows], target[rows], cfg.seed, cfg.head_c)
-
-
-def cluster_prototypes(run: Path, table: ProposalTable, target: np.ndarray) -> NearestExamples:
-    """SSOD-Cluster by nearest class mean: each named class's members' mean embedding, made
-    unit length, as its one example. No background class: on the tuning worlds the
-    background's examples took true objects' detections (README, SSOD-Cluster)."""
-    vectors = read_embeddings(run / EMBEDDINGS, len(table))
-    classes = np.unique(target[target > 0])
-    means = np.stack([vectors[target == c].mean(axis=0) for c in classes])
-    means /= np.linalg.norm(means, axis=1, keepdims=True)
-    return NearestExamples(means.astype(np.float32), classes.astype(np.int64))
 
 
 def named_from_file(path: Path, seq: Sequence) -> tuple[dict[int, int], int, dict]:
