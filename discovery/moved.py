@@ -56,11 +56,12 @@ def changes(
     centroids_b_in_a_m: np.ndarray,
     max_embedding_distance: float = 0.8,
     stay_radius_m: float = 0.1,
-    position_weight: float = 0.25,
+    position_weight: float = 0.1,
     position_scale_m: float = 1.0,
 ) -> list[Change]:
     """The fate of every object of both scans, A's objects first in their order, then B's new
-    ones."""
+    ones. ``position_weight`` stays small: homes move things metres at a time, so a term
+    above the embeddings' own gaps pairs a moved object's neighbour-in-place with it."""
     from scipy.optimize import linear_sum_assignment
 
     na, nb = len(embeddings_a), len(embeddings_b)

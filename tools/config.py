@@ -730,7 +730,7 @@ class ObjectMapConfig(Section):
         0.1, gt=0, description="ssod moved: an object that moved less than this stayed (m)."
     )
     moved_position_weight: float = Field(
-        0.25, ge=0, description="ssod moved: weight of position (per metre, up to 1 m) in matching."
+        0.1, ge=0, description="ssod moved: weight of position (per metre, up to 1 m) in matching."
     )
     moved_place_share: float = Field(
         0.5,

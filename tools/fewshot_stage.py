@@ -178,7 +178,8 @@ def fewshot(
                 scored(f"ssod_dist_k{k}_d{d}", dist.classify(test_v))
             )
             if k == largest and d == 0:
-                save_detector(out / "detector_dist.pt", model, saved, config, dist, instances)
+                save_detector(out / "detector_dist.pt", model, saved, config, dist, instances,
+                              "ssod_dist")  # fmt: skip
             if k in cfg.untrained_shots:
                 test_u, train_u = vectors["untrained"]
                 plain = NearestExamples(train_u[ex], kind[ex])
@@ -217,7 +218,8 @@ def fewshot(
             found = classifier.classify(vectors["trained"][0])
         cluster["ap"] = scored("ssod_cluster", found)
         save_detector(out / "detector_cluster.pt", model, saved, config, classifier,
-                      {**instances, **cluster["extra_names"]})  # fmt: skip
+                      {**instances, **cluster["extra_names"]},
+                      f"ssod_cluster_{cfg.cluster_detector}")  # fmt: skip
     categories = {i: c for i, (_, c) in instances.items()}
     reachable = discoverable(train_table, instances, config.discovery.min_members)
     summary = {
@@ -478,10 +480,12 @@ def map_plot(summary: dict) -> bytes:
 
 
 def save_detector(path: Path, model: Embedder, saved: dict, config: SsodConfig, classifier,
-                  names: dict[int, tuple[str, str]]) -> None:  # fmt: skip
+                  names: dict[int, tuple[str, str]], detector: str) -> None:  # fmt: skip
     """One file holding everything ``ssod detect`` needs: the embedder, its classifier, the
     class names and the proposal settings the embeddings were made with; for a fine-tuned
-    Faster R-CNN (``classifier`` from ``trained_detector``) the whole network instead."""
+    Faster R-CNN (``classifier`` from ``trained_detector``) the whole network instead.
+    ``detector`` names what made it (``ssod_dist``, ``ssod_cluster_members``, ...): ``method``
+    is only the classifier's kind, which several detectors share."""
     import torch
 
     if hasattr(classifier, "ssod_classes"):
@@ -494,7 +498,7 @@ def save_detector(path: Path, model: Embedder, saved: dict, config: SsodConfig, 
                 "bias": torch.from_numpy(classifier.bias),
                 "classes": torch.from_numpy(classifier.classes)}  # fmt: skip
     save_torch(
-        {"format": DETECTOR_FORMAT, **body,
+        {"format": DETECTOR_FORMAT, **body, "detector": detector,
          "embedder": None if body["method"] == "frcnn" else
                      {"kind": model.kind, "config": model.config(), "state": model.state_dict()},
          "embedding": saved.get("embedding", {}),
@@ -570,7 +574,7 @@ def detect(
     imageio.atomic_write_text(out / "images.json", json.dumps(images))
     names = {int(i): tuple(v) for i, v in saved["names"].items()}
     result = {"frames": len(seq), "detections": len(found), "method": saved["method"],
-              "map50": None}  # fmt: skip
+              "detector": saved.get("detector", saved["method"]), "map50": None}  # fmt: skip
     if seq.has_annotations:
         gt = coco.ground_truth(coco_images(seq), names)
         imageio.atomic_write_text(out / "coco_gt.json", json.dumps(gt))

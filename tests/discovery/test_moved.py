@@ -50,6 +50,23 @@ def test_position_settles_look_alikes():
     assert all(c.status == "stayed" for c in found)
 
 
+def test_a_nearby_object_does_not_take_the_match_of_one_that_moved_far():
+    # Object 0 moved 6 m, near where object 1 stood; object 1 is gone. Its embedding lies a
+    # little farther from B's object than object 0's does, and nearness must not make up for it.
+    rng = np.random.default_rng(2)
+    emb = _unit(rng, 2)
+    look = emb[0] + 0.07 * _unit(rng, 1)[0]
+    emb[1] = look + 0.13 * _unit(rng, 1)[0]
+    emb /= np.linalg.norm(emb, axis=1, keepdims=True)
+    look /= np.linalg.norm(look)
+    cen = np.array([[0, 0, 0], [6, 0, 0]], float)
+    found = changes(emb, cen, look[None], np.array([[6.3, 0, 0]]))
+    by_a = {c.a: c for c in found if c.a is not None}
+    assert np.linalg.norm(emb[0] - look) + 0.25 > np.linalg.norm(emb[1] - look) + 0.075
+    assert by_a[0].status == "moved" and by_a[0].b == 0
+    assert by_a[1].status == "missing"
+
+
 def test_moved_scores():
     reported = {1: "moved", 2: "stayed", 3: "moved", 4: "stayed", 5: "missing"}
     # 7 moved but is in no object map; 5 moved, is in both maps, and was reported missing.

@@ -105,7 +105,7 @@ def test_detect_applies_a_detector_to_a_sequence(ssod, discovered, perception_wo
     images = json.loads((out / "images.json").read_text())
     assert found and {d["image_id"] for d in found} <= {i["id"] for i in images}
     assert len(list((out / "frames").glob("*.jpg"))) == len(images)
-    assert "map50" in stdout
+    assert "map50" in stdout and "ssod_dist" in stdout
     code, _, err = ssod("detect", root / "g1" / "embedder.pt", perception_world / "grid_2",
                         "--out", tmp_path / "bad")  # fmt: skip
     assert code == 2 and "not a detector" in err
@@ -345,8 +345,11 @@ def test_the_default_cluster_detector_holds_every_named_member_and_background(di
     root, cfg, _ = discovered
     cluster = json.loads((root / "g2" / "metrics.json").read_text())["ssod_cluster"]
     assert cluster["detector"] == "members"
-    _, classifier, _ = load_detector(root / "g2" / "fewshot" / "detector_cluster.pt")
+    _, classifier, record = load_detector(root / "g2" / "fewshot" / "detector_cluster.pt")
     assert isinstance(classifier, NearestExamples)
+    assert record["detector"] == "ssod_cluster_members" and record["method"] == "dist"
+    _, _, record = load_detector(root / "g2" / "fewshot" / "detector_dist.pt")
+    assert record["detector"] == "ssod_dist"
     config = load_config(cfg)
     seq = run_sequence(root / "g1", config)
     table = ProposalTable.read(root / "g1" / "proposals.csv", len(seq))
