@@ -16,6 +16,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from mapping.geometry import box_iou
+
 
 @dataclass(frozen=True, eq=False)
 class Geometry:
@@ -128,25 +130,53 @@ def overlap(a: Geometry, b: Geometry) -> float:
     return shared / (a.volume_m3 + b.volume_m3 - shared)
 
 
-def merged_groups(shapes: list[Geometry], min_overlap: float) -> list[list[int]]:
+def merged_groups(
+    shapes: list[Geometry], min_overlap: float, apart: np.ndarray | None = None
+) -> list[list[int]]:
     """Groups of indices of ``shapes`` joined where two overlap by at least ``min_overlap``
-    (transitively), each group sorted, groups ordered by their first index."""
-    from scipy.sparse import coo_matrix
-    from scipy.sparse.csgraph import connected_components
-
+    (transitively), each group sorted, groups ordered by their first index. Where the (n, n)
+    bool ``apart`` marks two as different things, no group holds both: pairs join from the
+    most overlapping down, and a join that would bring an apart pair together is skipped."""
     n = len(shapes)
-    rows, cols = [], []
-    for i in range(n):
-        for j in range(i + 1, n):
-            if overlap(shapes[i], shapes[j]) >= min_overlap:
-                rows.append(i)
-                cols.append(j)
-    graph = coo_matrix((np.ones(len(rows)), (rows, cols)), shape=(n, n))
-    _, component = connected_components(graph, directed=False)
-    groups: dict[int, list[int]] = {}
-    for i, c in enumerate(component):
-        groups.setdefault(int(c), []).append(i)
-    return sorted(groups.values(), key=lambda g: g[0])
+    pairs = [(overlap(shapes[i], shapes[j]), i, j) for i in range(n) for j in range(i + 1, n)]
+    group = [{i} for i in range(n)]
+    for share, i, j in sorted(pairs, key=lambda p: -p[0]):
+        if share < min_overlap or group[i] is group[j]:
+            continue
+        if apart is not None and apart[np.ix_(sorted(group[i]), sorted(group[j]))].any():
+            continue
+        joined = group[i] | group[j]
+        for k in joined:
+            group[k] = joined
+    unique = {id(g): sorted(g) for g in group}
+    return sorted(unique.values(), key=lambda g: g[0])
+
+
+def seen_apart(
+    frame: np.ndarray, boxes_xyxy_px: np.ndarray, cluster: np.ndarray, least_iou: float
+) -> set[tuple[int, int]]:
+    """Pairs (c, d), c < d, of the clusters in ``cluster`` (by proposal, -1 none; ``frame``
+    and ``boxes_xyxy_px`` by proposal too) that hold proposals of common frames without
+    covering one thing there: the median over those frames of their members' best box IoU is
+    under ``least_iou``. Views of one object split over clusters by viewpoint share few
+    frames, and share boxes in them; two neighbours, or an object and the shelf around it,
+    share frames at boxes apart, as the training's negatives do. Clusters sharing no frame
+    are not apart."""
+    if least_iou <= 0:
+        return set()
+    ids = np.unique(cluster[cluster >= 0])
+    members = {int(c): np.flatnonzero(cluster == c) for c in ids}
+    out = set()
+    for n, c in enumerate(ids):
+        for d in ids[n + 1 :]:
+            a, b = members[int(c)], members[int(d)]
+            best = [
+                box_iou(boxes_xyxy_px[a[frame[a] == f]], boxes_xyxy_px[b[frame[b] == f]]).max()
+                for f in np.intersect1d(frame[a], frame[b])
+            ]
+            if best and float(np.median(best)) < least_iou:
+                out.add((int(c), int(d)))
+    return out
 
 
 def nearest_centroid_errors(

@@ -723,6 +723,14 @@ class ObjectMapConfig(Section):
         le=1,
         description="Objects merge where their axis-aligned boxes' 3D IoU is this or more.",
     )
+    merge_view_iou: float = Field(
+        0.45,
+        ge=0,
+        le=1,
+        description="Two clusters with proposals in common frames merge only where, in those"
+        " frames, their boxes overlap at least this much (median best 2D IoU): two things seen"
+        " side by side in one frame are two objects (0 = 3D overlap alone).",
+    )
     moved_max_embedding_distance: float = Field(
         0.8, gt=0, le=2, description="ssod moved: farthest mean embeddings of one object's views."
     )

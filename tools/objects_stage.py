@@ -42,6 +42,7 @@ from discovery.objectmap import (
     geometry_of,
     merged_groups,
     nearest_centroid_errors,
+    seen_apart,
     supported_points,
 )
 from mapping import imageio
@@ -131,7 +132,8 @@ def object_map(run: Path, config: SsodConfig, progress: Progress | None = None) 
     write_config(run, config)
     raw, crops = cluster_points(seq, table, cluster, vectors, poses, cfg, progress)
     shapes = {c: shape_of(list(views.values()), cfg) for c, views in raw.items() if views}
-    groups, oversized = object_groups(shapes, raw, cfg)
+    apart = seen_apart(table.frame, table.boxes_xyxy_px, cluster, cfg.merge_view_iou)
+    groups, oversized = object_groups(shapes, raw, cfg, apart)
     kept = sorted(c for group, _ in groups for c in group)
     objects, merged_label = [], np.where(np.isin(cluster, kept), cluster, -1)
     for group, shape in groups:
@@ -169,10 +171,14 @@ def _object_sized(shape: Shape, cfg: ObjectMapConfig) -> bool:
 
 
 def object_groups(
-    shapes: dict[int, Shape], raw: dict[int, dict[int, np.ndarray]], cfg: ObjectMapConfig
+    shapes: dict[int, Shape],
+    raw: dict[int, dict[int, np.ndarray]],
+    cfg: ObjectMapConfig,
+    apart: set[tuple[int, int]] = frozenset(),
 ) -> tuple[list[tuple[list[int], Geometry]], list[int]]:
     """The objects as (clusters, geometry) from each cluster's ``shapes`` and ``raw`` points
-    ({frame: world points (n,3)} a cluster), and the clusters dropped as not object-sized.
+    ({frame: world points (n,3)} a cluster), and the clusters dropped as not object-sized;
+    two clusters ``apart`` (pairs (c, d), c < d, from ``seen_apart``) never merge directly.
 
     Furniture and walls leave before the merge: they are not objects of the map, and an object
     merged with one would not be object-sized. Clusters whose fused points are not object-sized
@@ -183,7 +189,8 @@ def object_groups(
     oversized = sorted(enough - set(sized))
     kept = sorted(sized)
     out = []
-    for group in merged_groups([sized[c] for c in kept], cfg.merge_overlap):
+    banned = np.array([[(min(c, d), max(c, d)) in apart for d in kept] for c in kept], bool)
+    for group in merged_groups([sized[c] for c in kept], cfg.merge_overlap, banned):
         group = [kept[i] for i in group]
         if len(group) == 1:
             out.append((group, sized[group[0]]))

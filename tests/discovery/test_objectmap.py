@@ -13,6 +13,7 @@ from discovery.objectmap import (
     nearest_centroid_errors,
     overlap,
     rigid_alignment,
+    seen_apart,
     supported_points,
 )
 from mapping.geometry import make_T, transform_points
@@ -92,6 +93,34 @@ def test_overlapping_objects_merge_transitively_and_apart_ones_do_not():
     assert merged_groups([a, b, c, far], 0.3) == [[0, 1, 2], [3]]
     assert merged_groups([a, c], 0.3) == [[0], [1]]
     assert merged_groups([a, far], 0.3) == [[0], [1]]
+
+
+def test_objects_seen_apart_do_not_merge_directly():
+    rng = np.random.default_rng(3)
+    a, b, c = (geometry_of(_cube(rng, [x, 0, 0])) for x in (0, 0.02, 0.04))
+    apart = np.zeros((3, 3), bool)
+    apart[0, 1] = apart[1, 0] = True
+    assert merged_groups([a, b], 0.3, apart[:2, :2]) == [[0], [1]]
+    assert merged_groups([a, b, c], 0.3, apart) in ([[0, 2], [1]], [[0], [1, 2]])  # never all
+
+
+def test_clusters_seen_side_by_side_in_their_common_frames_are_apart():
+    box = [100, 100, 200, 200]
+    beside = [210, 100, 310, 200]
+    nearly = [105, 100, 205, 200]  # IoU 0.9 with box
+    rows = [  # (frame, box, cluster)
+        (0, box, 0), (0, beside, 1), (1, box, 0), (1, beside, 1), (2, box, 1),  # 0, 1 beside
+        (0, nearly, 2), (1, nearly, 2), (1, beside, 2),  # 2 covers 0's object in both frames
+        (5, box, 3), (6, box, 0),  # 3 shares no frame with anyone
+        (0, beside, -1),
+    ]  # fmt: skip
+    frame = np.array([r[0] for r in rows])
+    boxes = np.array([r[1] for r in rows], float)
+    cluster = np.array([r[2] for r in rows])
+    assert seen_apart(frame, boxes, cluster, 0.45) == {(0, 1)}
+    # 1 and 2 share frames 0 and 1: beside 0's box there (IoU 0), then on one box (IoU 1.0).
+    assert seen_apart(frame, boxes, cluster, 0.6) == {(0, 1), (1, 2)}
+    assert seen_apart(frame, boxes, cluster, 0.0) == set()
 
 
 def test_a_small_object_inside_a_larger_box_is_not_merged_into_it():

@@ -39,6 +39,9 @@ def test_a_shelf_is_dropped_and_the_object_on_it_kept_whole():
     assert oversized == [0]
     assert [g for g, _ in groups] == [[1, 2]]
     assert np.max(groups[0][1].aabb_max_m - groups[0][1].aabb_min_m) < 0.3
+    # Seen side by side in a frame, the two bottle clusters are two bottles.
+    groups, _ = object_groups(shapes, raw, ObjectMapConfig(), apart={(1, 2)})
+    assert [g for g, _ in groups] == [[1], [2]]
 
 
 def test_clusters_whose_union_is_not_object_sized_stay_apart():
