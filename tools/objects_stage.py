@@ -178,7 +178,7 @@ def object_groups(
 ) -> tuple[list[tuple[list[int], Geometry]], list[int]]:
     """The objects as (clusters, geometry) from each cluster's ``shapes`` and ``raw`` points
     ({frame: world points (n,3)} a cluster), and the clusters dropped as not object-sized;
-    two clusters ``apart`` (pairs (c, d), c < d, from ``seen_apart``) never merge directly.
+    two clusters ``apart`` (pairs (c, d), c < d, from ``seen_apart``) never share an object.
 
     Furniture and walls leave before the merge: they are not objects of the map, and an object
     merged with one would not be object-sized. Clusters whose fused points are not object-sized
