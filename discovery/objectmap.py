@@ -137,19 +137,21 @@ def merged_groups(
     (transitively), each group sorted, groups ordered by their first index. Where the (n, n)
     bool ``apart`` marks two as different things, no group holds both: pairs join from the
     most overlapping down, and a join that would bring an apart pair together is skipped."""
+    from scipy.cluster.hierarchy import DisjointSet
+
     n = len(shapes)
     pairs = [(overlap(shapes[i], shapes[j]), i, j) for i in range(n) for j in range(i + 1, n)]
-    group = [{i} for i in range(n)]
+    groups = DisjointSet(range(n))
     for share, i, j in sorted(pairs, key=lambda p: -p[0]):
-        if share < min_overlap or group[i] is group[j]:
+        if share < min_overlap or groups.connected(i, j):
             continue
-        if apart is not None and apart[np.ix_(sorted(group[i]), sorted(group[j]))].any():
+        if (
+            apart is not None
+            and apart[np.ix_(list(groups.subset(i)), list(groups.subset(j)))].any()
+        ):
             continue
-        joined = group[i] | group[j]
-        for k in joined:
-            group[k] = joined
-    unique = {id(g): sorted(g) for g in group}
-    return sorted(unique.values(), key=lambda g: g[0])
+        groups.merge(i, j)
+    return sorted((sorted(g) for g in groups.subsets()), key=lambda g: g[0])
 
 
 def seen_apart(
@@ -164,19 +166,30 @@ def seen_apart(
     are not apart."""
     if least_iou <= 0:
         return set()
-    ids = np.unique(cluster[cluster >= 0])
-    members = {int(c): np.flatnonzero(cluster == c) for c in ids}
-    out = set()
-    for n, c in enumerate(ids):
-        for d in ids[n + 1 :]:
-            a, b = members[int(c)], members[int(d)]
-            best = [
-                box_iou(boxes_xyxy_px[a[frame[a] == f]], boxes_xyxy_px[b[frame[b] == f]]).max()
-                for f in np.intersect1d(frame[a], frame[b])
-            ]
-            if best and float(np.median(best)) < least_iou:
-                out.add((int(c), int(d)))
-    return out
+    keep = np.flatnonzero(cluster >= 0)
+    keep = keep[np.argsort(frame[keep], kind="stable")]
+    # One frame at a time: only clusters present together are compared (a home's hundreds of
+    # clusters would make every pair too many).
+    keys, best = [], []
+    for rows in np.split(keep, np.flatnonzero(np.diff(frame[keep])) + 1):
+        ids, inv = np.unique(cluster[rows], return_inverse=True)
+        if len(ids) < 2:
+            continue
+        per = np.zeros((len(ids), len(ids)))
+        np.maximum.at(per, (np.repeat(inv, len(rows)), np.tile(inv, len(rows))),
+                      box_iou(boxes_xyxy_px[rows], boxes_xyxy_px[rows]).ravel())  # fmt: skip
+        i, j = np.triu_indices(len(ids), 1)
+        keys.append(np.c_[ids[i], ids[j]])
+        best.append(per[i, j])
+    if not keys:
+        return set()
+    pair, at = np.unique(np.concatenate(keys), axis=0, return_inverse=True)
+    at = at.ravel()
+    values = np.concatenate(best)[np.lexsort((np.concatenate(best), at))]
+    counts = np.bincount(at, minlength=len(pair))
+    start = np.cumsum(counts) - counts
+    median = (values[start + (counts - 1) // 2] + values[start + counts // 2]) / 2
+    return {(int(c), int(d)) for (c, d), m in zip(pair, median) if m < least_iou}
 
 
 def nearest_centroid_errors(
