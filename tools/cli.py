@@ -783,7 +783,7 @@ def bench_command(
         typer.Option(
             "--readme",
             help="Write the run's headline table into this Markdown file, between its two"
-            " `ssod bench --readme` markers.",
+            " `ssod bench --readme` markers, and its targets table where the file marks it.",
         ),
     ] = None,
     from_results: Annotated[
@@ -812,9 +812,9 @@ def bench_command(
                             **{"quick_out" if quick else "out": str(out) if out else None,
                                "quick_frames" if quick else "frames": frames})  # fmt: skip
     if readme is not None:
-        from tools.headline import headline_bounds
+        from tools.headline import bench_tables_bounds
 
-        headline_bounds(readme)  # before a run of half an hour, not after it
+        bench_tables_bounds(readme)  # before a run of half an hour, not after it
     if from_results:
         results = read_results(results_path(config, quick))
     else:
@@ -834,10 +834,10 @@ def bench_command(
 
 def _write_headline(readme: Path, results: dict) -> None:
     from mapping.imageio import atomic_write_text
-    from tools.headline import headline_table, with_headline
+    from tools.headline import with_bench_tables
 
-    atomic_write_text(readme, with_headline(readme, headline_table(results)))
-    console.print(f"headline table written into {escape(str(readme))}")
+    atomic_write_text(readme, with_bench_tables(readme, results))
+    console.print(f"bench tables written into {escape(str(readme))}")
 
 
 def _figure(value: object) -> str:

@@ -1,7 +1,11 @@
-"""The README's headline table of a bench run: one row a figure, one column a house and their mean.
+"""The README's tables of a bench run: the headline table (one row a figure, one column a house
+and their mean) and the targets table (one row a target: the worst house's value, the mean,
+whether it was met).
 
-``ssod bench --readme FILE`` writes it between ``HEADLINE_START`` and ``HEADLINE_END`` in FILE,
-so the README's figures are the results file's, never a hand copy of them.
+``ssod bench --readme FILE`` writes the first between ``HEADLINE_START`` and ``HEADLINE_END`` in
+FILE and the second between ``TARGETS_START`` and ``TARGETS_END`` where FILE has those, so the
+README's figures are the results file's, never a hand copy of them: a hand-kept list of what was
+met goes stale at the next run.
 """
 
 from __future__ import annotations
@@ -14,6 +18,8 @@ from tools.bench import TARGETS, house_columns, is_number, mean_of
 
 HEADLINE_START = "<!-- ssod bench --readme: the headline table starts here -->"
 HEADLINE_END = "<!-- ssod bench --readme: the headline table ends here -->"
+TARGETS_START = "<!-- ssod bench --readme: the targets table starts here -->"
+TARGETS_END = "<!-- ssod bench --readme: the targets table ends here -->"
 _SYMBOL = {">=": "≥", ">": ">", "<=": "≤"}
 
 
@@ -95,6 +101,24 @@ def _rows() -> tuple[Row, ...]:
 
 ROWS = _rows()
 
+# The targets' figures that are not a house's row of the headline table: the tour's (house
+# 9001's first scan), the readers' and renderer's, and the suite's own.
+_TARGET_LABELS = {
+    "render_fps_1core": "rendering, frames/s on one core",
+    "read_fps_avd": "reading AVD, frames/s",
+    "read_fps_tum": "reading TUM, frames/s",
+    "read_peak_growth": "reading's traced peak, all frames / half of them",
+    "map_ate_pct_path": "tour ATE, % of the path",
+    "map_vs_best_baseline": "tour ATE / the best baseline's",
+    "map_odometry_fps": "tour odometry, frames/s",
+    "map_tsdf_fps": "tour TSDF, frames/s",
+    "map_fps": "tour mapping stage, frames/s",
+    "proposals_per_frame_max": "proposals in a frame, most",
+    "meanshift_20k_seconds": "mean-shift on 20,000 embeddings, s",
+    "suite_minutes": "the full suite, minutes",
+    "suite_minutes_quick": "the quick suite, minutes",
+}
+
 
 def headline_table(results: dict) -> str:
     """The table (Markdown, no trailing newline) of ``results`` (``bench/results.json``'s
@@ -124,27 +148,90 @@ def _target(row: Row) -> str:
     return "" if rule is None else f"{_SYMBOL[rule[0]]} {rule[1]:.4g}"
 
 
-def headline_bounds(readme: Path) -> tuple[list[str], int, int]:
+def targets_table(results: dict) -> str:
+    """The table (Markdown, no trailing newline) of every target ``results``' summary judged,
+    in ``bench.TARGETS``' order: the worst house's value (the one judged), the mean over the
+    houses, the target and whether it was met."""
+    labels = {row.keys[0]: row.label for row in ROWS if len(row.keys) == 1} | _TARGET_LABELS
+    lines = ["| figure | worst house | mean | target | met |", "|" + " --- |" * 5]
+    for key, (op, _) in TARGETS.items():
+        judged = results.get("summary", {}).get(key)
+        if judged is None:
+            continue
+        met = {True: "yes", False: "**no**"}.get(judged["met"], "-")
+        cells = [_figure(judged[k]) for k in ("worst", "mean")]
+        target = f"{_SYMBOL[op]} {TARGETS[key][1]:.4g}"
+        lines.append("| " + " | ".join([labels.get(key, f"`{key}`"), *cells, target, met]) + " |")
+    return "\n".join(lines)
+
+
+def _figure(value) -> str:
+    if not is_number(value):
+        return "-"
+    if isinstance(value, int):
+        return str(value)
+    digits = next(d for bound, d in ((100, 0), (10, 1), (1, 2), (0, 3)) if abs(value) >= bound)
+    return f"{value:.{digits}f}"
+
+
+HEADLINE = (HEADLINE_START, HEADLINE_END)
+TARGETS_MARKERS = (TARGETS_START, TARGETS_END)
+_NAMES = {HEADLINE: "headline table", TARGETS_MARKERS: "targets table"}
+
+
+def headline_bounds(
+    readme: Path, markers: tuple[str, str] = HEADLINE
+) -> tuple[list[str], int, int]:
     """(``readme``'s lines, the start marker's line, the end marker's line); an ``InputError``
-    naming the file unless it is a UTF-8 file whose markers are each a line of its own, once,
-    the start first."""
+    naming the file unless it is a UTF-8 file whose ``markers`` are each a line of its own,
+    once, the start first."""
     if not Path(readme).is_file():
         raise InputError(readme, "no such Markdown file to write the headline table into")
     try:
         lines = Path(readme).read_text(encoding="utf-8").splitlines(keepends=True)
     except UnicodeDecodeError as err:
         raise InputError(readme, f"not UTF-8 text ({err.reason} at byte {err.start})") from None
+    return lines, *_marked_span(readme, lines, markers)
+
+
+def _marked_span(readme: Path, lines: list[str], markers: tuple[str, str]) -> tuple[int, int]:
     found = [[n for n, line in enumerate(lines) if line.strip() == m]
-             for m in (HEADLINE_START, HEADLINE_END)]  # fmt: skip
+             for m in markers]  # fmt: skip
     if [len(f) for f in found] != [1, 1] or found[0][0] > found[1][0]:
         counts = f"{len(found[0])} start and {len(found[1])} end lines"
-        both = f"{HEADLINE_START!r} and {HEADLINE_END!r}"
-        raise InputError(readme, f"no headline table's markers ({counts}, or the end first):"
+        both = f"{markers[0]!r} and {markers[1]!r}"
+        raise InputError(readme, f"no {_NAMES[markers]}'s markers ({counts}, or the end first):"
                          f" put {both} on lines of their own where the table goes")  # fmt: skip
-    return lines, found[0][0], found[1][0]
+    return found[0][0], found[1][0]
 
 
-def with_headline(readme: Path, table: str) -> str:
-    """``readme``'s text with ``table`` between its two markers (``headline_bounds``)."""
+def _spliced(lines: list[str], start: int, end: int, table: str) -> list[str]:
+    return [*lines[: start + 1], table + "\n", *lines[end:]]
+
+
+def with_headline(readme: Path, table: str, markers: tuple[str, str] = HEADLINE) -> str:
+    """``readme``'s text with ``table`` between its two ``markers`` (``headline_bounds``)."""
+    return "".join(_spliced(*headline_bounds(readme, markers), table))
+
+
+def bench_tables_bounds(readme: Path) -> tuple[list[str], int, int]:
+    """``headline_bounds`` of ``readme``, having also checked the targets table's markers
+    where the file has either of them."""
     lines, start, end = headline_bounds(readme)
-    return "".join(lines[: start + 1]) + table + "\n" + "".join(lines[end:])
+    if _marks_targets(lines):
+        _marked_span(readme, lines, TARGETS_MARKERS)
+    return lines, start, end
+
+
+def _marks_targets(lines: list[str]) -> bool:
+    return any(line.strip() in (TARGETS_START, TARGETS_END) for line in lines)
+
+
+def with_bench_tables(readme: Path, results: dict) -> str:
+    """``readme``'s text with the headline table of ``results`` between its markers and,
+    where the file marks a place for it, the targets table between its."""
+    lines = _spliced(*bench_tables_bounds(readme), headline_table(results))
+    if _marks_targets(lines):
+        start, end = _marked_span(readme, lines, TARGETS_MARKERS)
+        lines = _spliced(lines, start, end, targets_table(results))
+    return "".join(lines)

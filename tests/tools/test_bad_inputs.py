@@ -25,7 +25,7 @@ from tests.mapping.builders import (
     write_lines,
     write_tum,
 )
-from tools.headline import HEADLINE_END, HEADLINE_START
+from tools.headline import HEADLINE_END, HEADLINE_START, TARGETS_START
 
 
 @dataclass(frozen=True)
@@ -230,6 +230,9 @@ CATALOGUE = [
     Row("a README without the headline table's markers (checked before a bench run starts)",
         _headline(RESULTS, "# r\n"),
         "README.md", "no headline table's markers"),
+    Row("a README with the targets table's start marker and no end",
+        _headline(RESULTS, MARKED + TARGETS_START + "\n"),
+        "README.md", "no targets table's markers"),
 ]  # fmt: skip
 
 

@@ -188,17 +188,71 @@ def test_with_headline_replaces_only_the_marked_table(tmp_path):
         with_headline(readme, "| new |")
 
 
-def test_the_readme_headline_table_is_the_bench_results_file():
-    """The README's table is ``ssod bench --readme``'s output for ``bench/results.json``: a
-    bench run whose README was not regenerated fails here."""
+def test_the_targets_table_shows_the_worst_house_the_mean_and_the_verdict():
+    from tools.headline import targets_table
+
+    results = {
+        "summary": {
+            "association_gt_precision": {"worst": 0.9, "mean": 0.93, "met": False},
+            "map_fps": {"worst": 12.34, "mean": 12.34, "met": True},
+            "proposals_per_frame_max": {"worst": 53, "mean": 37.0, "met": True},
+            "suite_minutes_quick": {"worst": None, "mean": None, "met": None},
+        }
+    }
+    lines = targets_table(results).splitlines()
+    assert lines[0] == "| figure | worst house | mean | target | met |"
+    assert lines[2:] == [  # in TARGETS' order, the headline table's labels where it has them
+        "| tour mapping stage, frames/s | 12.3 | 12.3 | ≥ 10 | yes |",
+        "| proposals in a frame, most | 53 | 37.0 | ≤ 100 | yes |",
+        "| association, GT poses: precision | 0.900 | 0.930 | ≥ 0.95 | **no** |",
+        "| the quick suite, minutes | - | - | ≤ 10 | - |",
+    ]
+    assert targets_table({"worlds": []}).count("\n") == 1  # no summary: the head alone
+
+
+def test_with_bench_tables_writes_the_targets_table_only_where_it_is_marked(tmp_path):
+    from mapping.errors import InputError
+    from tools.headline import (
+        HEADLINE_END,
+        HEADLINE_START,
+        TARGETS_END,
+        TARGETS_START,
+        with_bench_tables,
+    )
+
+    results = {
+        "worlds": [{"seed": 1, "discovery_recall": 0.8}],
+        "summary": {"discovery_recall": {"worst": 0.8, "mean": 0.8, "met": True}},
+    }
+    readme = tmp_path / "README.md"
+    headline = f"{HEADLINE_START}\n| old |\n{HEADLINE_END}\n"
+    readme.write_text(headline)
+    text = with_bench_tables(readme, results)
+    assert "| discovery recall (same) | 0.80 | ≥ 0.75 |" in text and "worst house" not in text
+    readme.write_text(f"{headline}\nmet:\n{TARGETS_START}\n| old |\n{TARGETS_END}\nend\n")
+    text = with_bench_tables(readme, results)
+    assert "| old |" not in text and text.endswith(
+        f"met:\n{TARGETS_START}\n| figure | worst house | mean | target | met |\n"
+        f"| --- | --- | --- | --- | --- |\n| discovery recall (same) | 0.800 | 0.800 | ≥ 0.75 |"
+        f" yes |\n{TARGETS_END}\nend\n"
+    )
+    readme.write_text(f"{headline}{TARGETS_END}\n")  # an end marker alone
+    with pytest.raises(InputError, match="no targets table's markers"):
+        with_bench_tables(readme, results)
+
+
+def test_the_readme_tables_are_the_bench_results_file():
+    """The README's headline and targets tables are ``ssod bench --readme``'s output for
+    ``bench/results.json``: a bench run whose README was not regenerated fails here."""
     from pathlib import Path
 
-    from tools.headline import headline_table, with_headline
+    from tools.headline import TARGETS_START, with_bench_tables
 
     root = Path(__file__).parents[2]
     results = json.loads((root / "bench" / "results.json").read_text())
     readme = root / "README.md"
-    assert with_headline(readme, headline_table(results)) == readme.read_text(), (
+    assert TARGETS_START in readme.read_text()
+    assert with_bench_tables(readme, results) == readme.read_text(), (
         "run `ssod bench --from-results --readme README.md`"
     )
 
@@ -256,6 +310,8 @@ def test_ssod_bench_quick_reads_and_writes_apart_from_the_full_suite(ssod, tmp_p
 
 
 def test_ssod_bench_refuses_a_readme_without_markers_before_it_runs(ssod, tmp_path, monkeypatch):
+    from tools.headline import HEADLINE_END, HEADLINE_START, TARGETS_START
+
     def never(*args, **kwargs):
         raise AssertionError("the suite ran before the README was checked")
 
@@ -264,6 +320,9 @@ def test_ssod_bench_refuses_a_readme_without_markers_before_it_runs(ssod, tmp_pa
     readme.write_text("# no markers\n")
     code, _, err = ssod("bench", "--out", tmp_path / "results.json", "--readme", readme)
     assert code == 2 and "no headline table's markers" in err
+    readme.write_text(f"{HEADLINE_START}\n{HEADLINE_END}\n{TARGETS_START}\n")  # no end
+    code, _, err = ssod("bench", "--out", tmp_path / "results.json", "--readme", readme)
+    assert code == 2 and "no targets table's markers" in err
     assert sorted(p.name for p in tmp_path.iterdir()) == ["README.md"]
     code, _, err = ssod("bench", "--from-results", "--out", tmp_path / "results.json")
     assert code == 2 and "--readme" in err
