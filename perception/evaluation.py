@@ -101,15 +101,19 @@ def retrieval_r1(
     gallery: np.ndarray,
     gallery_instance: np.ndarray,
     answerable_only: bool = True,
+    per_instance: bool = False,
 ) -> float | None:
     """Share of queries on an instance whose nearest gallery proposal (Euclidean distance) is on
-    the same instance, or None without queries or gallery.
+    the same instance, or None without queries or gallery; with ``per_instance`` the mean over
+    the queries' instances of each one's share.
 
     The gallery is every proposal of the other scan, background included (a query nearest to
     a patch of wall is a miss), except the ignored ones (on boxes under the size filter). With
     ``answerable_only`` a query counts only where its instance has a proposal in the gallery:
     one whose instance the other scan's proposals never cover cannot be retrieved by any
-    embedding, and would score the proposals rather than the embedding.
+    embedding, and would score the proposals rather than the embedding. The share over queries
+    weighs an instance by its proposals: on a short scan one instance can hold most of them
+    (25 of 31 in a quick bench run), and ``per_instance`` weighs every instance alike.
     """
     from sklearn.neighbors import NearestNeighbors
 
@@ -121,7 +125,10 @@ def retrieval_r1(
         return None
     index = NearestNeighbors(n_neighbors=1).fit(gallery[g])
     nearest = index.kneighbors(query[q], return_distance=False)[:, 0]
-    return float(np.mean(gallery_instance[g][nearest] == query_instance[q]))
+    hits, asked = gallery_instance[g][nearest] == query_instance[q], query_instance[q]
+    if not per_instance:
+        return float(np.mean(hits))
+    return float(np.mean([hits[asked == i].mean() for i in np.unique(asked)]))
 
 
 def retrieval_queries(

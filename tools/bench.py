@@ -116,6 +116,10 @@ RUN_FIGURES = {
     "embedding_retrieval_r1_untrained": ("test", "metrics", "embedding.retrieval_r1_untrained"),
     "embedding_retrieval_r1_all_queries": (
         "test", "metrics", "embedding.retrieval_r1_all_queries"),
+    "embedding_retrieval_r1_per_instance": (
+        "test", "metrics", "embedding.retrieval_r1_per_instance"),
+    "embedding_retrieval_r1_untrained_per_instance": (
+        "test", "metrics", "embedding.retrieval_r1_untrained_per_instance"),
     "embedding_queries": ("test", "metrics", "embedding.queries"),
     "discovery_precision": ("", "metrics", "discovery.precision"),
     "discovery_recall": ("", "metrics", "discovery.recall"),

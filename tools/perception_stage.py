@@ -609,6 +609,12 @@ def embed(
             metrics[f"retrieval_r1_untrained{suffix}"] = retrieval_r1(
                 untrained_vectors, mine, untrained_gallery, theirs, only
             )
+        metrics["retrieval_r1_per_instance"] = retrieval_r1(
+            vectors, mine, gallery_vectors, theirs, per_instance=True
+        )
+        metrics["retrieval_r1_untrained_per_instance"] = retrieval_r1(
+            untrained_vectors, mine, untrained_gallery, theirs, per_instance=True
+        )
         metrics["gallery"] = str(gallery)
         metrics["queries"] = int(retrieval_queries(mine, theirs).sum())
         metrics["queries_all"] = int(retrieval_queries(mine, theirs, False).sum())

@@ -74,3 +74,13 @@ def test_retrieval_r1_scores_answerable_queries_unless_asked_for_all():
     assert retrieval_r1(query, query_instance, gallery, gallery_instance) == 1.0
     assert retrieval_r1(query, query_instance, gallery, gallery_instance, False) == 0.5
     assert retrieval_queries(query_instance, gallery_instance).tolist() == [True, False]
+
+
+def test_retrieval_r1_per_instance_weighs_every_instance_alike():
+    gallery = np.array([[1.0, 0.0], [0.0, 1.0], [0.9, 0.1]])
+    gallery_instance = np.array([1, 2, 0])  # the background proposal sits beside instance 1
+    # Three queries on instance 1, all nearest the background one; one on instance 2, a hit.
+    query = np.array([[0.92, 0.08], [0.91, 0.09], [0.93, 0.07], [0.1, 0.9]])
+    query_instance = np.array([1, 1, 1, 2])
+    assert retrieval_r1(query, query_instance, gallery, gallery_instance) == 0.25
+    assert retrieval_r1(query, query_instance, gallery, gallery_instance, per_instance=True) == 0.5

@@ -30,6 +30,8 @@ def test_every_stage_writes_its_files_and_metrics(scans):
     e2 = json.loads((g2 / "metrics.json").read_text())["embedding"]
     assert 0.0 <= e2["retrieval_r1"] <= 1.0 and 0.0 <= e2["retrieval_r1_untrained"] <= 1.0
     assert 0 < e2["queries"] <= e2["queries_all"]
+    for key in ("retrieval_r1_per_instance", "retrieval_r1_untrained_per_instance"):
+        assert 0.0 <= e2[key] <= 1.0
 
 
 def test_association_is_scored_per_pose_source(ssod, quick_config, tiny_world, tmp_path):
