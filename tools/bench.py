@@ -232,6 +232,10 @@ def read_results(path: Path) -> dict:
     worlds = results["worlds"]
     if not worlds or not all(isinstance(w, dict) and "seed" in w for w in worlds):
         raise InputError(path, "not a results file of ssod bench (a world without its seed)")
+    summary = results.get("summary", {})
+    if not isinstance(summary, dict) or not all(isinstance(v, dict) for v in summary.values()):
+        raise InputError(path, "not a results file of ssod bench (a summary that is not a"
+                         " table of targets)")  # fmt: skip
     return results
 
 

@@ -158,8 +158,8 @@ def targets_table(results: dict) -> str:
         judged = results.get("summary", {}).get(key)
         if judged is None:
             continue
-        met = {True: "yes", False: "**no**"}.get(judged["met"], "-")
-        cells = [_figure(judged[k]) for k in ("worst", "mean")]
+        met = {True: "yes", False: "**no**"}.get(judged.get("met"), "-")
+        cells = [_figure(judged.get(k)) for k in ("worst", "mean")]
         target = f"{_SYMBOL[op]} {TARGETS[key][1]:.4g}"
         lines.append("| " + " | ".join([labels.get(key, f"`{key}`"), *cells, target, met]) + " |")
     return "\n".join(lines)
