@@ -10,6 +10,7 @@ met goes stale at the next run.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -166,7 +167,7 @@ def targets_table(results: dict) -> str:
 
 
 def _figure(value) -> str:
-    if not is_number(value):
+    if not is_number(value) or not math.isfinite(value):
         return "-"
     if isinstance(value, int):
         return str(value)

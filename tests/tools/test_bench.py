@@ -196,7 +196,7 @@ def test_the_targets_table_shows_the_worst_house_the_mean_and_the_verdict():
             "association_gt_precision": {"worst": 0.9, "mean": 0.93, "met": False},
             "map_fps": {"worst": 12.34, "mean": 12.34, "met": True},
             "proposals_per_frame_max": {"worst": 53, "mean": 37.0, "met": True},
-            "suite_minutes_quick": {"worst": None, "mean": None, "met": None},
+            "suite_minutes_quick": {"worst": None, "mean": float("nan"), "met": None},
         }
     }
     lines = targets_table(results).splitlines()
