@@ -183,13 +183,11 @@ def seen_apart(
         best.append(per[i, j])
     if not keys:
         return set()
+    from scipy.ndimage import median
+
     pair, at = np.unique(np.concatenate(keys), axis=0, return_inverse=True)
-    at = at.ravel()
-    values = np.concatenate(best)[np.lexsort((np.concatenate(best), at))]
-    counts = np.bincount(at, minlength=len(pair))
-    start = np.cumsum(counts) - counts
-    median = (values[start + (counts - 1) // 2] + values[start + counts // 2]) / 2
-    return {(int(c), int(d)) for (c, d), m in zip(pair, median) if m < least_iou}
+    medians = median(np.concatenate(best), at.ravel(), np.arange(len(pair)))
+    return {(int(c), int(d)) for (c, d), m in zip(pair, np.atleast_1d(medians)) if m < least_iou}
 
 
 def nearest_centroid_errors(

@@ -115,6 +115,19 @@ def retrieval_r1(
     weighs an instance by its proposals: on a short scan one instance can hold most of them
     (25 of 31 in a quick bench run), and ``per_instance`` weighs every instance alike.
     """
+    hits = retrieval_hits(query, query_instance, gallery, gallery_instance, answerable_only)
+    return None if hits is None else hit_rate(*hits, per_instance)
+
+
+def retrieval_hits(
+    query: np.ndarray,
+    query_instance: np.ndarray,
+    gallery: np.ndarray,
+    gallery_instance: np.ndarray,
+    answerable_only: bool = True,
+) -> tuple[np.ndarray, np.ndarray] | None:
+    """(hits (Q,) bool, the queries' instances (Q,)) of ``retrieval_r1``'s nearest-neighbour
+    search, or None without queries or gallery."""
     from sklearn.neighbors import NearestNeighbors
 
     q, g = (
@@ -125,10 +138,15 @@ def retrieval_r1(
         return None
     index = NearestNeighbors(n_neighbors=1).fit(gallery[g])
     nearest = index.kneighbors(query[q], return_distance=False)[:, 0]
-    hits, asked = gallery_instance[g][nearest] == query_instance[q], query_instance[q]
+    return gallery_instance[g][nearest] == query_instance[q], query_instance[q]
+
+
+def hit_rate(hits: np.ndarray, asked: np.ndarray, per_instance: bool = False) -> float:
+    """The share of ``hits``, or with ``per_instance`` the mean of each ``asked`` instance's."""
     if not per_instance:
         return float(np.mean(hits))
-    return float(np.mean([hits[asked == i].mean() for i in np.unique(asked)]))
+    _, instance = np.unique(asked, return_inverse=True)
+    return float(np.mean(np.bincount(instance, hits) / np.bincount(instance)))
 
 
 def retrieval_queries(

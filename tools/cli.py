@@ -820,7 +820,7 @@ def bench_command(
     else:
         results = _run_stage(run_bench, config, quick=quick)
     if readme is not None:
-        _write_headline(readme, results)
+        _write_bench_tables(readme, results)
     if from_results:
         return
     suite = results["worlds"][-1]
@@ -832,7 +832,7 @@ def bench_command(
         console.print(f"[red]targets missed:[/] {escape(', '.join(missed))}")
 
 
-def _write_headline(readme: Path, results: dict) -> None:
+def _write_bench_tables(readme: Path, results: dict) -> None:
     from mapping.imageio import atomic_write_text
     from tools.headline import with_bench_tables
 

@@ -149,7 +149,11 @@ def _joined(row: Row, values: list, digits: int) -> str:
 
 def _target(row: Row) -> str:
     rule = TARGETS.get(row.keys[0]) if len(row.keys) == 1 else None
-    return "" if rule is None else f"{_SYMBOL[rule[0]]} {rule[1]:.4g}"
+    return "" if rule is None else _rule_text(rule)
+
+
+def _rule_text(rule: tuple[str, float]) -> str:
+    return f"{_SYMBOL[rule[0]]} {rule[1]:.4g}"
 
 
 def targets_table(results: dict) -> str:
@@ -157,15 +161,16 @@ def targets_table(results: dict) -> str:
     in ``bench.TARGETS``' order: the worst house's value (the one judged), the mean over the
     houses, the target and whether it was met."""
     labels = {row.keys[0]: row.label for row in ROWS if len(row.keys) == 1} | _TARGET_LABELS
+    summary = results.get("summary", {})
     lines = ["| figure | worst house | mean | target | met |", "|" + " --- |" * 5]
-    for key, (op, _) in TARGETS.items():
-        judged = results.get("summary", {}).get(key)
+    for key, rule in TARGETS.items():
+        judged = summary.get(key)
         if judged is None:
             continue
         met = {True: "yes", False: "**no**"}.get(judged.get("met"), "-")
         cells = [_figure(judged.get(k)) for k in ("worst", "mean")]
-        target = f"{_SYMBOL[op]} {TARGETS[key][1]:.4g}"
-        lines.append("| " + " | ".join([labels.get(key, f"`{key}`"), *cells, target, met]) + " |")
+        row = [labels.get(key, f"`{key}`"), *cells, _rule_text(rule), met]
+        lines.append("| " + " | ".join(row) + " |")
     return "\n".join(lines)
 
 
@@ -183,19 +188,17 @@ TARGETS_MARKERS = (TARGETS_START, TARGETS_END)
 _NAMES = {HEADLINE: "headline table", TARGETS_MARKERS: "targets table"}
 
 
-def headline_bounds(
-    readme: Path, markers: tuple[str, str] = HEADLINE
-) -> tuple[list[str], int, int]:
-    """(``readme``'s lines, the start marker's line, the end marker's line); an ``InputError``
-    naming the file unless it is a UTF-8 file whose ``markers`` are each a line of its own,
-    once, the start first."""
+def headline_bounds(readme: Path) -> tuple[list[str], int, int]:
+    """(``readme``'s lines, the headline table's start marker's line, its end marker's line);
+    an ``InputError`` naming the file unless it is a UTF-8 file whose markers are each a line
+    of its own, once, the start first."""
     if not Path(readme).is_file():
         raise InputError(readme, "no such Markdown file to write the headline table into")
     try:
         lines = Path(readme).read_text(encoding="utf-8").splitlines(keepends=True)
     except UnicodeDecodeError as err:
         raise InputError(readme, f"not UTF-8 text ({err.reason} at byte {err.start})") from None
-    return lines, *_marked_span(readme, lines, markers)
+    return lines, *_marked_span(readme, lines, HEADLINE)
 
 
 def _marked_span(readme: Path, lines: list[str], markers: tuple[str, str]) -> tuple[int, int]:
@@ -213,9 +216,9 @@ def _spliced(lines: list[str], start: int, end: int, table: str) -> list[str]:
     return [*lines[: start + 1], table + "\n", *lines[end:]]
 
 
-def with_headline(readme: Path, table: str, markers: tuple[str, str] = HEADLINE) -> str:
-    """``readme``'s text with ``table`` between its two ``markers`` (``headline_bounds``)."""
-    return "".join(_spliced(*headline_bounds(readme, markers), table))
+def with_headline(readme: Path, table: str) -> str:
+    """``readme``'s text with ``table`` between its headline markers (``headline_bounds``)."""
+    return "".join(_spliced(*headline_bounds(readme), table))
 
 
 def bench_tables_bounds(readme: Path) -> tuple[list[str], int, int]:

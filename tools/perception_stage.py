@@ -39,6 +39,8 @@ from perception.evaluation import (
     association_scores,
     covered,
     gt_instances,
+    hit_rate,
+    retrieval_hits,
     retrieval_queries,
     retrieval_r1,
 )
@@ -602,19 +604,14 @@ def embed(
         untrained_vectors = embed_table(untrained, inputs, table, device)
         untrained_gallery = embed_table(untrained, gallery_inputs, gallery_table, device)
         mine, theirs = table.gt_instance, gallery_table.gt_instance
-        for suffix, only in (("", True), ("_all_queries", False)):
-            metrics[f"retrieval_r1{suffix}"] = retrieval_r1(
-                vectors, mine, gallery_vectors, theirs, only
-            )
-            metrics[f"retrieval_r1_untrained{suffix}"] = retrieval_r1(
-                untrained_vectors, mine, untrained_gallery, theirs, only
-            )
-        metrics["retrieval_r1_per_instance"] = retrieval_r1(
-            vectors, mine, gallery_vectors, theirs, per_instance=True
-        )
-        metrics["retrieval_r1_untrained_per_instance"] = retrieval_r1(
-            untrained_vectors, mine, untrained_gallery, theirs, per_instance=True
-        )
+        for name, q, g in (
+            ("retrieval_r1", vectors, gallery_vectors),
+            ("retrieval_r1_untrained", untrained_vectors, untrained_gallery),
+        ):
+            hits = retrieval_hits(q, mine, g, theirs)
+            metrics[name] = None if hits is None else hit_rate(*hits)
+            metrics[f"{name}_all_queries"] = retrieval_r1(q, mine, g, theirs, False)
+            metrics[f"{name}_per_instance"] = None if hits is None else hit_rate(*hits, True)
         metrics["gallery"] = str(gallery)
         metrics["queries"] = int(retrieval_queries(mine, theirs).sum())
         metrics["queries_all"] = int(retrieval_queries(mine, theirs, False).sum())
