@@ -13,12 +13,15 @@ Scan B's depth settles it: an object of A whose points B's frames still see wher
 something unlike it stands there now: an object of B (``taken_places``, within the stay
 radius or on most of its points: homes swap objects between places), or, where B never
 discovered the newcomer, B's proposals over the place, whose embeddings lie far from A's
-object (``looks_unlike``).
+object (``looks_unlike``), or unless the move has its own proof: the place of the B object it
+was matched to lay empty in scan A (``arrived``: A's depth saw past that object's points), so
+something came there, and B's proposals at the old place do not show A's object itself
+(``looks_alike``).
 """
 
 from __future__ import annotations
 
-from collections.abc import Iterable, Sequence
+from collections.abc import Collection, Iterable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -184,17 +187,18 @@ def stayed_in_place(
     least: int,
     look_least: int = 0,
     look_distance: float = 1.2,
+    arrived: Collection[int] = (),
 ) -> list[Change]:
     """``found`` with each object of A that scan B still sees in its place (``evidence`` by A's
-    index: at least ``least`` point-views, ``share`` of them on a surface, and what covers the
-    place not ``looks_unlike`` it) marked ``stayed``; the B object it had been matched to
-    becomes ``new``."""
+    index: ``held``, and what covers the place not ``looks_unlike`` it) marked ``stayed``,
+    unless it ``moved`` to one of the B objects ``arrived`` lists; the B object it had been
+    matched to becomes ``new``."""
     kept: list[Change] = []
     freed: list[int] = []
     for c in found:
         seen = evidence.get(c.a, PlaceEvidence(0, 0))
-        there = seen.on + seen.through >= least and seen.on >= share * (seen.on + seen.through)
-        there = there and not looks_unlike(seen, look_least, look_distance)
+        there = held(seen, share, least) and not looks_unlike(seen, look_least, look_distance)
+        there = there and not (c.status == "moved" and c.b in arrived)
         if c.status in ("moved", "missing") and there:
             kept.append(Change(c.a, None, "stayed", None))
             if c.b is not None:
@@ -202,6 +206,27 @@ def stayed_in_place(
         else:
             kept.append(c)
     return kept + [Change(None, j, "new", None) for j in freed]
+
+
+def held(seen: PlaceEvidence, share: float, least: int) -> bool:
+    """Whether a place is still filled: at least ``least`` point-views, ``share`` of them on a
+    surface."""
+    views = seen.on + seen.through
+    return views >= least and seen.on >= share * views
+
+
+def emptied(seen: PlaceEvidence, share: float, least: int) -> bool:
+    """Whether a place is shown empty: at least ``least`` point-views, under ``share`` of them
+    on a surface (too few views prove neither)."""
+    views = seen.on + seen.through
+    return views >= least and seen.on < share * views
+
+
+def looks_alike(seen: PlaceEvidence, distance: float) -> bool:
+    """Whether B's proposals over the place show the object itself: one look or more, at a
+    median embedding distance within ``distance``."""
+    looks = seen.look_distances
+    return bool(looks) and float(np.median(looks)) <= distance
 
 
 def looks_unlike(seen: PlaceEvidence, least: int, distance: float) -> bool:

@@ -753,6 +753,15 @@ class ObjectMapConfig(Section):
     moved_place_tolerance_m: float = Field(
         0.04, gt=0, description="ssod moved: depth within this (plus 2 % of it) meets a point (m)."
     )
+    moved_arrival_share: float = Field(
+        0.2,
+        ge=0,
+        le=1,
+        description="ssod moved: a move the place check would undo stands where scan A's depth"
+        " met under this share of the point-views of the B object it was matched to (at least"
+        " moved_place_least): its new place lay empty, so it arrived there (0 = the place"
+        " check alone).",
+    )
     moved_look_least: int = Field(
         3,
         ge=0,

@@ -27,9 +27,14 @@ import numpy as np
 
 from discovery.evaluation import discovery_scores
 from discovery.moved import (
+    Change,
     PlaceEvidence,
     changes,
     covering_box,
+    emptied,
+    held,
+    looks_alike,
+    looks_unlike,
     moved_scores,
     point_views,
     stayed_in_place,
@@ -431,7 +436,7 @@ def moved(run_a: Path, run_b: Path, config: SsodConfig) -> dict:
     found = changes(emb[0], cen_a, emb[1], cen_b, cfg.moved_max_embedding_distance,
                     cfg.moved_stay_radius_m, cfg.moved_position_weight)  # fmt: skip
     points_a = {n: _object_points(run_a, o) for n, o in enumerate(a["objects"])}
-    evidence = {}
+    evidence, arriving = {}, {}
     if cfg.moved_place_share > 0:
         points_b = [transform_points(T_A_B, _object_points(run_b, o)) for o in b["objects"]]
         taken = taken_places(emb[0], cen_a, emb[1], cen_b, cfg.moved_stay_radius_m,
@@ -439,11 +444,16 @@ def moved(run_a: Path, run_b: Path, config: SsodConfig) -> dict:
                              cfg.moved_place_tolerance_m, cfg.moved_place_share)  # fmt: skip
         asked = [c.a for c in found if c.status in ("moved", "missing") and c.a not in taken]
         evidence = place_evidences(run_b, points_a, asked, T_A_B, config, emb[0])
+        arriving = arrival_evidences(run_a, run_b, b, found, evidence, T_A_B, config)
+        arrived = {j for j, seen in arriving.items()
+                   if emptied(seen, cfg.moved_arrival_share, cfg.moved_place_least)}  # fmt: skip
         found = stayed_in_place(found, evidence, cfg.moved_place_share, cfg.moved_place_least,
-                                cfg.moved_look_least, cfg.moved_look_distance)  # fmt: skip
+                                cfg.moved_look_least, cfg.moved_look_distance,
+                                arrived)  # fmt: skip
     rows = [{"object_a": c.a, "object_b": c.b, "status": c.status, "distance_m": c.distance_m,
              "label": _label(a, c.a) or _label(b, c.b),
-             "place_views": _place_views(evidence[c.a]) if c.a in evidence else None}
+             "place_views": _place_views(evidence[c.a]) if c.a in evidence else None,
+             "arrival_views": _arrival_views(arriving, c)}
             for c in found]  # fmt: skip
     counts = {s: sum(r["status"] == s for r in rows) for s in ("stayed", "moved", "missing", "new")}
     record = {"run_a": str(run_a), "run_b": str(run_b), "T_A_B": T_A_B.tolist(),
@@ -465,6 +475,31 @@ def moved(run_a: Path, run_b: Path, config: SsodConfig) -> dict:
     return metrics
 
 
+def arrival_evidences(
+    run_a: Path, run_b: Path, b: dict, found: list[Change], evidence: dict[int, PlaceEvidence],
+    T_A_B: np.ndarray, config: SsodConfig,
+) -> dict[int, PlaceEvidence]:  # fmt: skip
+    """What scan A showed where B's objects stand, for the partners of the moves the place
+    check would undo: their old place still held in B (``evidence``), and B's proposals there
+    neither unlike A's object nor ``looks_alike`` it within ``objects.moved_look_distance``
+    (a look at the object itself says it stayed, whatever came elsewhere). Where such a
+    place lay empty in A (``emptied`` at ``objects.moved_arrival_share``), something arrived
+    there and the move stands. Scan A's frames are read only where there is such a move to
+    check."""
+    cfg = config.objects
+    if cfg.moved_arrival_share <= 0:
+        return {}
+    doubted = sorted(
+        c.b for c in found
+        if c.status == "moved" and c.a in evidence
+        and held(evidence[c.a], cfg.moved_place_share, cfg.moved_place_least)
+        and not looks_unlike(evidence[c.a], cfg.moved_look_least, cfg.moved_look_distance)
+        and not looks_alike(evidence[c.a], cfg.moved_look_distance)
+    )  # fmt: skip
+    points_b = {j: _object_points(run_b, b["objects"][j]) for j in doubted}
+    return place_evidences(run_a, points_b, doubted, inverse(T_A_B), config)
+
+
 def place_evidences(
     run_b: Path, points_a: dict[int, np.ndarray], asked: list[int], T_A_B: np.ndarray,
     config: SsodConfig, embeddings_a: np.ndarray | None = None,
@@ -474,7 +509,8 @@ def place_evidences(
     poses, one frame in memory at a time and every object's points projected at once; with
     ``embeddings_a`` (A's objects' embeddings, by index), also how B's proposals over the
     place look. {} with a warning where B's frames or poses cannot be had (matching alone
-    decides then)."""
+    decides then). Asked the other way round (B's objects' points, ``inverse(T_A_B)``, run A),
+    it tells what scan A showed where B's objects stand."""
     cfg = config.objects
     if not asked:
         return {}
@@ -515,6 +551,13 @@ def place_evidences(
                     looks[n].append(round(float(gap), 4))
     return {i: PlaceEvidence(int(on[n]), int(through[n]), tuple(looks[n]))
             for n, i in enumerate(asked)}  # fmt: skip
+
+
+def _arrival_views(arriving: dict[int, PlaceEvidence], change: Change) -> dict | None:
+    if change.status != "moved" or change.b not in arriving:
+        return None
+    seen = arriving[change.b]
+    return {"on": seen.on, "through": seen.through}
 
 
 def _place_views(seen: PlaceEvidence) -> dict:

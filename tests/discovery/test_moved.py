@@ -9,6 +9,9 @@ from discovery.moved import (
     PlaceEvidence,
     changes,
     covering_box,
+    emptied,
+    held,
+    looks_alike,
     looks_unlike,
     moved_scores,
     place_evidence,
@@ -98,6 +101,33 @@ def test_an_object_still_seen_in_place_stayed_and_its_look_alike_is_new():
         (0, None, "stayed"), (1, None, "stayed"), (2, 0, "moved"), (3, None, "missing"),
         (None, 1, "new"),
     ]  # fmt: skip
+
+
+def test_a_move_to_a_place_scan_a_saw_empty_stands_against_the_place_check():
+    found = [Change(0, 1, "moved", 2.0), Change(1, 0, "moved", 3.0),
+             Change(2, None, "missing", None)]  # fmt: skip
+    held_there = {n: PlaceEvidence(90, 10) for n in range(3)}
+    # B's object 1 stands where A's depth saw through: it arrived, A's object 0 did move.
+    out = stayed_in_place(found, held_there, 0.5, 50, arrived={1})
+    assert [(c.a, c.b, c.status) for c in out] == [
+        (0, 1, "moved"), (1, None, "stayed"), (2, None, "stayed"), (None, 0, "new"),
+    ]  # fmt: skip
+    assert [c.status for c in stayed_in_place(found, held_there, 0.5, 50)] == [
+        "stayed", "stayed", "stayed", "new", "new",
+    ]  # fmt: skip
+
+
+def test_a_place_is_held_or_emptied_only_on_enough_views():
+    assert held(PlaceEvidence(60, 40), 0.5, 50) and not emptied(PlaceEvidence(60, 40), 0.5, 50)
+    assert emptied(PlaceEvidence(10, 90), 0.5, 50) and not held(PlaceEvidence(10, 90), 0.5, 50)
+    for few in (PlaceEvidence(40, 0), PlaceEvidence(0, 40)):
+        assert not held(few, 0.5, 50) and not emptied(few, 0.5, 50)
+
+
+def test_a_place_looks_like_the_object_on_any_look_within_the_limit():
+    assert looks_alike(PlaceEvidence(90, 10, (0.1, 0.9)), 0.8)  # median 0.5
+    assert not looks_alike(PlaceEvidence(90, 10, (0.7, 1.5)), 0.8)
+    assert not looks_alike(PlaceEvidence(90, 10), 0.8)  # no look, no say
 
 
 def test_a_place_an_unlike_object_holds_is_taken():

@@ -170,6 +170,10 @@ def test_moved_matches_the_two_object_maps(ssod, discovered):
     checked = [c["place_views"] for c in record["changes"] if c["place_views"] is not None]
     for seen in checked:
         assert set(seen) == {"on", "through", "looks", "look_distance"}
+    for c in record["changes"]:  # what scan A showed at a move's new place, where it was asked
+        assert c["arrival_views"] is None or (
+            c["status"] == "moved" and set(c["arrival_views"]) == {"on", "through"}
+        )
     assert (root / "g2" / "moved_map.ply").stat().st_size > 0
     m = json.loads((root / "g2" / "metrics.json").read_text())["moved"]
     assert sum(m[s] for s in ("stayed", "moved", "missing")) == len(a)
@@ -194,6 +198,33 @@ def test_the_looks_at_a_place_see_the_object_there_and_not_its_opposite(discover
     # Embeddings turned around: what stands there looks like something else.
     turned = place_evidences(run, points, asked, np.eye(4), config, -emb)
     assert all(looks_unlike(turned[n], 1, 1.2) for n in looked)
+
+
+def test_an_object_arrived_where_scan_a_saw_nothing_and_not_where_it_stood(discovered):
+    from discovery.moved import Change, PlaceEvidence, emptied, held
+    from tools.config import load_config, with_overrides
+    from tools.objects_stage import arrival_evidences, read_objects
+
+    root, cfg, _ = discovered
+    run, config = root / "g1", load_config(cfg)
+    objects = read_objects(run)
+    n = len(objects["objects"])
+    # Each object matched to itself as if it had moved, its old place still held.
+    found = [Change(i, i, "moved", 1.0) for i in range(n)]
+    held_there = {i: PlaceEvidence(90, 10) for i in range(n)}
+
+    def arrived(T_A_B, config=config):
+        seen = arrival_evidences(run, run, objects, found, held_there, T_A_B, config)
+        return {j for j, e in seen.items() if emptied(e, 0.2, 50)}, seen
+
+    in_place, seen = arrived(np.eye(4))
+    assert n and in_place == set() and sorted(seen) == list(range(n))
+    assert sum(held(e, 0.5, 50) for e in seen.values()) >= n / 2
+    lifted = np.eye(4)
+    lifted[2, 3] = 0.5  # half a metre up (the world's z), into the air A's frames saw past
+    assert len(arrived(lifted)[0]) >= n / 2
+    unchecked = with_overrides(config, "objects", moved_arrival_share=0.0)
+    assert arrived(lifted, unchecked) == (set(), {})
 
 
 def test_stages_say_what_to_run_first(ssod, scans, tmp_path):
