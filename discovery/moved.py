@@ -197,7 +197,7 @@ def stayed_in_place(
     freed: list[int] = []
     for c in found:
         seen = evidence.get(c.a, PlaceEvidence(0, 0))
-        there = held(seen, share, least) and not looks_unlike(seen, look_least, look_distance)
+        there = still_there(seen, share, least, look_least, look_distance)
         there = there and not (c.status == "moved" and c.b in arrived)
         if c.status in ("moved", "missing") and there:
             kept.append(Change(c.a, None, "stayed", None))
@@ -206,6 +206,14 @@ def stayed_in_place(
         else:
             kept.append(c)
     return kept + [Change(None, j, "new", None) for j in freed]
+
+
+def still_there(
+    seen: PlaceEvidence, share: float, least: int, look_least: int, look_distance: float
+) -> bool:
+    """Whether scan B shows A's object in its place: the place ``held``, and what covers it
+    not ``looks_unlike`` it."""
+    return held(seen, share, least) and not looks_unlike(seen, look_least, look_distance)
 
 
 def held(seen: PlaceEvidence, share: float, least: int) -> bool:

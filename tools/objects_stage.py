@@ -32,12 +32,11 @@ from discovery.moved import (
     changes,
     covering_box,
     emptied,
-    held,
     looks_alike,
-    looks_unlike,
     moved_scores,
     point_views,
     stayed_in_place,
+    still_there,
     taken_places,
 )
 from discovery.objectmap import (
@@ -444,7 +443,7 @@ def moved(run_a: Path, run_b: Path, config: SsodConfig) -> dict:
                              cfg.moved_place_tolerance_m, cfg.moved_place_share)  # fmt: skip
         asked = [c.a for c in found if c.status in ("moved", "missing") and c.a not in taken]
         evidence = place_evidences(run_b, points_a, asked, T_A_B, config, emb[0])
-        arriving = arrival_evidences(run_a, run_b, b, found, evidence, T_A_B, config)
+        arriving = arrival_evidences(run_a, points_b, found, evidence, config)
         arrived = {j for j, seen in arriving.items()
                    if emptied(seen, cfg.moved_arrival_share, cfg.moved_place_least)}  # fmt: skip
         found = stayed_in_place(found, evidence, cfg.moved_place_share, cfg.moved_place_least,
@@ -476,28 +475,28 @@ def moved(run_a: Path, run_b: Path, config: SsodConfig) -> dict:
 
 
 def arrival_evidences(
-    run_a: Path, run_b: Path, b: dict, found: list[Change], evidence: dict[int, PlaceEvidence],
-    T_A_B: np.ndarray, config: SsodConfig,
+    run_a: Path, points_b_in_a_m: list[np.ndarray], found: list[Change],
+    evidence: dict[int, PlaceEvidence], config: SsodConfig,
 ) -> dict[int, PlaceEvidence]:  # fmt: skip
-    """What scan A showed where B's objects stand, for the partners of the moves the place
-    check would undo: their old place still held in B (``evidence``), and B's proposals there
-    neither unlike A's object nor ``looks_alike`` it within ``objects.moved_look_distance``
-    (a look at the object itself says it stayed, whatever came elsewhere). Where such a
-    place lay empty in A (``emptied`` at ``objects.moved_arrival_share``), something arrived
-    there and the move stands. Scan A's frames are read only where there is such a move to
-    check."""
+    """What scan A showed where B's objects stand (``points_b_in_a_m``, by B's index, in A's
+    frame), for the partners of the moves the place check would undo: their old place
+    ``still_there`` in B (``evidence``), and B's proposals there not ``looks_alike`` A's
+    object within ``objects.moved_look_distance`` either (a look at the object itself says it
+    stayed, whatever came elsewhere). Where such a place lay empty in A (``emptied`` at
+    ``objects.moved_arrival_share``), something arrived there and the move stands. Scan A's
+    frames are read only where there is such a move to check."""
     cfg = config.objects
     if cfg.moved_arrival_share <= 0:
         return {}
     doubted = sorted(
         c.b for c in found
         if c.status == "moved" and c.a in evidence
-        and held(evidence[c.a], cfg.moved_place_share, cfg.moved_place_least)
-        and not looks_unlike(evidence[c.a], cfg.moved_look_least, cfg.moved_look_distance)
+        and still_there(evidence[c.a], cfg.moved_place_share, cfg.moved_place_least,
+                        cfg.moved_look_least, cfg.moved_look_distance)
         and not looks_alike(evidence[c.a], cfg.moved_look_distance)
     )  # fmt: skip
-    points_b = {j: _object_points(run_b, b["objects"][j]) for j in doubted}
-    return place_evidences(run_a, points_b, doubted, inverse(T_A_B), config)
+    points = {j: points_b_in_a_m[j] for j in doubted}
+    return place_evidences(run_a, points, doubted, np.eye(4), config)  # already in A's frame
 
 
 def place_evidences(
@@ -509,8 +508,8 @@ def place_evidences(
     poses, one frame in memory at a time and every object's points projected at once; with
     ``embeddings_a`` (A's objects' embeddings, by index), also how B's proposals over the
     place look. {} with a warning where B's frames or poses cannot be had (matching alone
-    decides then). Asked the other way round (B's objects' points, ``inverse(T_A_B)``, run A),
-    it tells what scan A showed where B's objects stand."""
+    decides then). Asked of run A with points in A's frame (``T_A_B`` the identity), it tells
+    what scan A showed where B's objects stand."""
     cfg = config.objects
     if not asked:
         return {}

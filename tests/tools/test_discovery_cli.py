@@ -202,8 +202,9 @@ def test_the_looks_at_a_place_see_the_object_there_and_not_its_opposite(discover
 
 def test_an_object_arrived_where_scan_a_saw_nothing_and_not_where_it_stood(discovered):
     from discovery.moved import Change, PlaceEvidence, emptied, held
+    from mapping.geometry import transform_points
     from tools.config import load_config, with_overrides
-    from tools.objects_stage import arrival_evidences, read_objects
+    from tools.objects_stage import _object_points, arrival_evidences, read_objects
 
     root, cfg, _ = discovered
     run, config = root / "g1", load_config(cfg)
@@ -214,7 +215,8 @@ def test_an_object_arrived_where_scan_a_saw_nothing_and_not_where_it_stood(disco
     held_there = {i: PlaceEvidence(90, 10) for i in range(n)}
 
     def arrived(T_A_B, config=config):
-        seen = arrival_evidences(run, run, objects, found, held_there, T_A_B, config)
+        points_b = [transform_points(T_A_B, _object_points(run, o)) for o in objects["objects"]]
+        seen = arrival_evidences(run, points_b, found, held_there, config)
         return {j for j, e in seen.items() if emptied(e, 0.2, 50)}, seen
 
     in_place, seen = arrived(np.eye(4))
