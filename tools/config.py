@@ -522,6 +522,16 @@ class DiscoveryConfig(Section):
         " with the 2,000-step embedding (the paper used 0.6 on its embedding; README).",
     )
     min_members: int = Field(8, ge=1, description="Clusters with fewer proposals are dropped.")
+    small_min_members: int = Field(
+        2,
+        ge=0,
+        description="Clusters under min_members but of at least this many proposals are kept"
+        " apart as small clusters (clusters.json 'small'): not discovered objects (not scored,"
+        " not mapped), but offered for naming after the kept ones (ssod label, SSOD-Cluster's"
+        " oracle), so an object seen in few frames can be named too; 0 (or min_members or"
+        " more) = none. Chosen on tuning worlds 13-16, 18, 21, 25 and the demo house (README,"
+        " SSOD-Cluster).",
+    )
     objects_only: bool = Field(
         False,
         description="Cluster only the object-like proposals (perception.embedding's object_*"

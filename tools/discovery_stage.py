@@ -4,7 +4,9 @@ Reads ``proposals.csv`` and ``embeddings.npy`` (``ssod embed``), clusters the em
 mean-shift and writes, atomically:
 
 - ``clusters.json``: the bandwidth, the least cluster size, and per cluster its id and
-  members (proposal id, frame, frame name, box), largest cluster first;
+  members (proposal id, frame, frame name, box), largest cluster first; then the ``small``
+  clusters (at least ``small_min_members``, under ``min_members``; ids after the kept ones),
+  no discovered objects but offered for naming (``ssod label``, SSOD-Cluster's oracle);
 - ``cluster_montage.png``: one row of crops per cluster (the largest clusters first);
 - with annotations, ``discovery_pr.png`` (precision/recall over the sweep's bandwidths) and
   ``tsne.png`` (a 2-D t-SNE of the embeddings coloured by ground-truth instance);
@@ -61,9 +63,13 @@ def discover(
         else np.ones(len(table), bool)
     )
     centres = proposal_places(run, seq, table, cfg, progress)
-    labels = cluster_labels(vectors, bandwidth, cfg, chosen, centres)
+    every = shifted_labels(vectors, bandwidth, cfg, chosen, centres)
+    labels = drop_small(every, cfg.min_members)
+    small = small_clusters(every, labels, cfg)
     seconds = time.perf_counter() - started
-    imageio.atomic_write_text(run / CLUSTERS, clusters_json(table, seq, labels, bandwidth, cfg))
+    imageio.atomic_write_text(
+        run / CLUSTERS, clusters_json(table, seq, labels, bandwidth, cfg, small)
+    )
     montage = cluster_montage(seq, table, labels, cfg)
     if montage is not None:
         imageio.atomic_write_bytes(run / "cluster_montage.png", montage)
@@ -72,8 +78,9 @@ def discover(
         "objects_only": cfg.objects_only,
         "place_radius_m": cfg.place_radius_m if centres is not None else 0.0,
         "fragment_radius_m": cfg.fragment_radius_m if centres is not None else 0.0,
-        "clusters": int(labels.max() + 1) if len(labels) else 0,
+        "clusters": _count(labels),
         "clustered": int((labels >= 0).sum()),
+        "small_clusters": _count(small) - _count(labels),
         "proposals": len(table),
         "seconds": seconds,
     }
@@ -125,15 +132,17 @@ def read_embeddings(path: Path, proposals: int) -> np.ndarray:
     return vectors.astype(np.float32, copy=False)
 
 
-def read_cluster_labels(path: Path, proposals: int) -> np.ndarray:
-    """(N,) the cluster of each proposal in a ``clusters.json`` (-1: none), or a clear error."""
+def read_cluster_labels(path: Path, proposals: int, small: bool = False) -> np.ndarray:
+    """(N,) the cluster of each proposal in a ``clusters.json`` (-1: none), the ``small``
+    clusters too when asked (a file without them has none), or a clear error."""
     path = Path(path)
     if not path.is_file():
         raise InputError(path, "no clusters: run `ssod discover` on this run folder first")
     try:
         document = json.loads(path.read_text())
         labels = np.full(proposals, -1, np.int64)
-        for cluster in document["clusters"]:
+        listed = document["clusters"] + (document.get("small", []) if small else [])
+        for cluster in listed:
             ids = np.array([m["proposal"] for m in cluster["members"]], np.int64)
             if len(ids) and (ids.min() < 0 or ids.max() >= proposals):
                 raise ValueError(f"a member lies outside the {proposals} proposals")
@@ -150,9 +159,34 @@ def cluster_labels(
     chosen: np.ndarray | None = None,
     centres_m: np.ndarray | None = None,
 ) -> np.ndarray:
-    """(N,) cluster of each embedding (of the ``chosen`` ones; the rest -1), split by the
-    places ``centres_m`` (N, 3) when given and their fragments of one place joined, clusters
-    under ``min_members`` dropped (-1)."""
+    """(N,) the kept cluster of each embedding: ``shifted_labels`` with clusters under
+    ``min_members`` dropped (-1), the rest numbered by decreasing size."""
+    return drop_small(shifted_labels(vectors, bandwidth, cfg, chosen, centres_m), cfg.min_members)
+
+
+def small_clusters(every: np.ndarray, kept: np.ndarray, cfg: DiscoveryConfig) -> np.ndarray:
+    """(N,) ``kept`` (``drop_small`` of ``every``) with the clusters of ``every`` it dropped
+    that hold at least ``small_min_members`` added, numbered after the kept ones by
+    decreasing size. An instance seen in few frames has no kept cluster; naming its small
+    one is the only way SSOD-Cluster learns it (README, SSOD-Cluster)."""
+    least = cfg.small_min_members
+    if least == 0 or least >= cfg.min_members:
+        return kept.copy()
+    dropped = np.where(kept < 0, every, -1)
+    small = drop_small(dropped, least)
+    return np.where(small >= 0, small + _count(kept), kept)
+
+
+def shifted_labels(
+    vectors: np.ndarray,
+    bandwidth: float,
+    cfg: DiscoveryConfig,
+    chosen: np.ndarray | None = None,
+    centres_m: np.ndarray | None = None,
+) -> np.ndarray:
+    """(N,) mean-shift cluster of each embedding (of the ``chosen`` ones; the rest -1), split
+    by the places ``centres_m`` (N, 3) when given and their fragments of one place joined;
+    clusters of any size."""
     labels = np.full(len(vectors), -1, np.int64)
     chosen = np.ones(len(vectors), bool) if chosen is None else chosen
     if not chosen.any():
@@ -166,7 +200,7 @@ def cluster_labels(
             labels = joined_fragments(
                 labels, vectors, centres_m, cfg.min_members, cfg.fragment_radius_m, alike
             )
-    return drop_small(labels, cfg.min_members)
+    return labels
 
 
 def proposal_places(
@@ -190,9 +224,31 @@ def proposal_places(
     return centres
 
 
-def clusters_json(table: ProposalTable, seq, labels: np.ndarray, bandwidth: float, cfg) -> str:
+def clusters_json(
+    table: ProposalTable, seq, labels: np.ndarray, bandwidth: float, cfg, small: np.ndarray
+) -> str:
+    """The document: the kept clusters of ``labels``, then the clusters ``small`` adds."""
+    kept = _count(labels)
+    document = {
+        "bandwidth": bandwidth,
+        "min_members": cfg.min_members,
+        "small_min_members": cfg.small_min_members,
+        "sequence": str(getattr(seq, "root", "")),
+        "unclustered": int((labels < 0).sum()),
+        "clusters": _listed(table, labels, range(kept)),
+        "small": _listed(table, small, range(kept, _count(small))),
+    }
+    return json.dumps(document, indent=1) + "\n"
+
+
+def _count(labels: np.ndarray) -> int:
+    """How many clusters labels numbered 0..K-1 (-1: none) hold."""
+    return int(labels.max() + 1) if len(labels) else 0
+
+
+def _listed(table: ProposalTable, labels: np.ndarray, ids: range) -> list[dict]:
     clusters = []
-    for c in range(int(labels.max() + 1) if len(labels) else 0):
+    for c in ids:
         members = np.flatnonzero(labels == c)
         clusters.append(
             {
@@ -208,14 +264,7 @@ def clusters_json(table: ProposalTable, seq, labels: np.ndarray, bandwidth: floa
                 ],
             }
         )
-    document = {
-        "bandwidth": bandwidth,
-        "min_members": cfg.min_members,
-        "sequence": str(getattr(seq, "root", "")),
-        "unclustered": int((labels < 0).sum()),
-        "clusters": clusters,
-    }
-    return json.dumps(document, indent=1) + "\n"
+    return clusters
 
 
 def cluster_montage(seq, table: ProposalTable, labels: np.ndarray, cfg) -> bytes | None:

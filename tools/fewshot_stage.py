@@ -17,7 +17,8 @@ Methods: ``ssod_dist`` (k labelled boxes per instance, nearest labelled embeddin
 2 - distance), ``baseline.untrained`` (the same on the untrained embedder),
 ``baseline.supervised`` (the same network trained on the k boxes with labels), with
 ``fewshot.supervised_frcnn`` ``baseline.supervised_frcnn`` (Faster R-CNN fine-tuned on the k
-boxes), and ``ssod_cluster`` (named clusters of the training run: the nearest named member's class,
+boxes), and ``ssod_cluster`` (named clusters of the training run, its kept and its small ones
+(``discovery.small_min_members``): the nearest named member's class,
 background members a class; with ``fewshot.cluster_detector: head`` a logistic-regression head
 over embeddings, ``prototypes`` the nearest named cluster's mean embedding, or ``frcnn`` Faster
 R-CNN fine-tuned on their boxes).
@@ -25,7 +26,7 @@ mAP is AP at IoU 0.5 per instance (pycocotools), averaged over instances, then o
 Beside each method's mAP over every evaluated instance, ``ssod_cluster`` and ``ssod_dist`` give
 it over the discoverable ones (``map50_discoverable``; ``ssod_cluster.discoverable`` counts
 them): those with at least ``discovery.min_members`` proposals in the training scan, the only
-ones a kept cluster can hold, so the only ones naming clusters can teach.
+ones a kept cluster can hold; naming a small cluster can teach a few more.
 """
 
 from __future__ import annotations
@@ -241,6 +242,7 @@ def fewshot(
             "per_category": _by_category(cluster["ap"], categories) if "ap" in cluster else {},
             "labels_spent": cluster["spent"],
             "named": cluster["named"],
+            "named_small": cluster["named_small"],
             "labels": cluster["source"],
             "training_boxes": int(named.sum()),
             "detector": cfg.cluster_detector,
@@ -326,11 +328,12 @@ def supervised_detector(labelled, examples, inputs, emb_cfg, cfg, k: int, draw: 
 
 
 def ssod_cluster(run: Path, seq: Sequence, table: ProposalTable, labels: Path | None, cfg) -> dict:
-    """SSOD-Cluster's training targets from the run's clusters and their names (``labels.yaml``
-    from ``ssod label`` when given or present in the run, else the oracle on the annotations):
-    ``target`` per proposal, the class id of a named cluster's member, ``BACKGROUND`` for a
+    """SSOD-Cluster's training targets from the run's clusters, its small ones included, and
+    their names (``labels.yaml`` from ``ssod label`` when given or present in the run, else the
+    oracle on the annotations; ``named_small`` counts the small clusters named): ``target``
+    per proposal, the class id of a named cluster's member, ``BACKGROUND`` for a
     proposal overlapping no named one of its frame above ``background_iou``, -1 for the rest."""
-    cluster = read_cluster_labels(run / CLUSTERS, len(table))
+    cluster = read_cluster_labels(run / CLUSTERS, len(table), small=True)
     path = labels if labels is not None else run / LABELS
     extra: dict[int, tuple[str, str]] = {}
     if labels is not None or path.is_file():
@@ -342,8 +345,9 @@ def ssod_cluster(run: Path, seq: Sequence, table: ProposalTable, labels: Path | 
     target = np.full(len(table), -1, np.int64)
     for c, instance in named.items():
         target[cluster == c] = instance
+    kept = int(read_cluster_labels(run / CLUSTERS, len(table)).max(initial=-1)) + 1
     result = {"target": target, "spent": spent, "named": len(named), "source": source,
-              "extra_names": extra}  # fmt: skip
+              "named_small": sum(c >= kept for c in named), "extra_names": extra}  # fmt: skip
     positive = target > 0
     near_named = np.zeros(len(table), bool)
     for f in np.unique(table.frame[positive]):
@@ -414,8 +418,8 @@ def _summary(per_draw: dict[int, list[dict]], categories: dict[int, str]) -> dic
 
 def discoverable(table: ProposalTable, instances, least: int) -> list[int]:
     """The evaluated ``instances`` a kept cluster of the training scan could hold: those with at
-    least ``least`` (discovery.min_members) proposals on them in ``table``. Naming clusters can
-    teach no other instance."""
+    least ``least`` (discovery.min_members) proposals on them in ``table``, the ones discovery
+    can find."""
     ids, counts = np.unique(table.gt_instance[table.gt_instance > 0], return_counts=True)
     many = {int(i) for i, n in zip(ids, counts) if n >= least}
     return sorted(i for i in instances if i in many)

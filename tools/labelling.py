@@ -69,19 +69,21 @@ def label(
     redo: bool = False,
     limit: int | None = None,
 ) -> dict:
-    """Ask a name for each cluster of the run (largest first): ``ask(question, default)``
+    """Ask a name for each cluster of the run (the kept ones largest first, then the small
+    ones the same way): ``ask(question, default)``
     returns the answer, '' to skip, ``q`` to stop. Returns the labels as written."""
     run = Path(run)
     seq = run_sequence(run, config)
     table = ProposalTable.read(run / PROPOSALS, len(seq))
-    cluster = read_cluster_labels(run / CLUSTERS, len(table))
+    cluster = read_cluster_labels(run / CLUSTERS, len(table), small=True)
     path = run / LABELS
     named, skipped = {}, []
     if path.is_file():
         previous = read_labels(path)
         named, skipped = previous["clusters"], previous["skipped"]
-    sizes = json.loads((run / CLUSTERS).read_text())["clusters"]
-    order = [int(c["id"]) for c in sizes][: limit or None]
+    document = json.loads((run / CLUSTERS).read_text())
+    listed = document["clusters"] + document.get("small", [])
+    order = [int(c["id"]) for c in listed][: limit or None]
     views = run / "label_views"
     views.mkdir(exist_ok=True)
     for c in order:

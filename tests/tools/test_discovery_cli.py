@@ -466,3 +466,75 @@ def test_fewshot_gives_each_draw_nested_examples_over_k(discovered, tmp_path, mo
     (d0, u0), (d1, u1), (e0, v0), (e1, v1) = zip(made[0:8:2], made[1:8:2])
     assert d0 <= e0 and d1 <= e1 and u0 <= v0 and u1 <= v1
     assert len(e0) > len(d0) and len(made) == 9  # the ninth: SSOD-Cluster's named members
+
+
+def test_small_clusters_follow_the_kept_ones_and_only_naming_reads_them(discovered, tmp_path):
+    from tools.discovery_stage import discover, read_cluster_labels
+
+    root, _, _ = discovered
+    run = tmp_path / "g1"
+    shutil.copytree(root / "g1", run)
+    config = _with_discovery(tmp_path, min_members=6, small_min_members=2)
+    metrics = discover(run, config)
+    doc = json.loads((run / "clusters.json").read_text())
+    kept, small = doc["clusters"], doc["small"]
+    assert small and doc["small_min_members"] == 2 and metrics["small_clusters"] == len(small)
+    assert [c["id"] for c in kept + small] == list(range(len(kept) + len(small)))
+    assert all(len(c["members"]) >= 6 for c in kept)
+    sizes = [len(c["members"]) for c in small]
+    assert sizes == sorted(sizes, reverse=True) and all(2 <= s < 6 for s in sizes)
+    # Small clusters are no discovered objects: unclustered, scored and mapped as before.
+    n = sum(1 for _ in open(run / "proposals.csv")) - 1
+    assert sum(len(c["members"]) for c in kept) + doc["unclustered"] == n
+    assert metrics["clusters"] == len(kept)
+    assert (read_cluster_labels(run / "clusters.json", n) < len(kept)).all()
+    every = read_cluster_labels(run / "clusters.json", n, small=True)
+    assert every.max() == len(kept) + len(small) - 1
+    off = _with_discovery(tmp_path, min_members=6, small_min_members=0)
+    discover(run, off)
+    assert json.loads((run / "clusters.json").read_text())["small"] == []
+
+
+def test_the_oracle_names_an_instance_whose_only_cluster_is_small(tmp_path):
+    from types import SimpleNamespace
+
+    from tools.config import FewshotConfig
+
+    # Instance 7 (frames 0-2) has kept cluster 0; instance 9 (frames 3-5) only small cluster 1.
+    frames = np.array([0, 1, 2, 3, 4, 5])
+    table = ProposalTable(
+        frame=frames, name=np.array([f"f{f}" for f in frames]),
+        boxes_xyxy_px=np.tile(np.array([[10, 10, 60, 60]], np.float32), (6, 1)),
+        score=np.ones(6, np.float32), gt_instance=np.array([7, 7, 7, 9, 9, 9]), frames=6,
+    )  # fmt: skip
+
+    def member(i):
+        return {"proposal": i, "frame": int(frames[i]), "name": f"f{i}",
+                "box_xyxy_px": [10.0, 10.0, 60.0, 60.0]}  # fmt: skip
+
+    document = {"bandwidth": 0.25, "min_members": 3, "small_min_members": 2, "sequence": "",
+                "unclustered": 3, "clusters": [{"id": 0, "members": [member(i) for i in range(3)]}],
+                "small": [{"id": 1, "members": [member(i) for i in (3, 4)]}]}  # fmt: skip
+    (tmp_path / "clusters.json").write_text(json.dumps(document))
+    seq = SimpleNamespace(instances={})
+    found = ssod_cluster(tmp_path, seq, table, None, FewshotConfig())
+    assert found["target"][:5].tolist() == [7, 7, 7, 9, 9]
+    assert found["named"] == 2 and found["named_small"] == 1 and found["spent"] == 2
+    document.pop("small")  # a clusters.json written before small clusters were kept
+    (tmp_path / "clusters.json").write_text(json.dumps(document))
+    found = ssod_cluster(tmp_path, seq, table, None, FewshotConfig())
+    assert found["named"] == 1 and found["named_small"] == 0
+
+
+def test_label_asks_the_small_clusters_after_the_kept_ones(ssod, discovered, monkeypatch, tmp_path):
+    root, cfg, _ = discovered
+    run = tmp_path / "g1"
+    shutil.copytree(root / "g1", run)
+    doc = json.loads((run / "clusters.json").read_text())
+    doc["small"] = [doc["clusters"].pop()]  # the smallest, its id after every kept one
+    (run / "clusters.json").write_text(json.dumps(doc))
+    kept = [c["id"] for c in doc["clusters"]]
+    monkeypatch.setattr("sys.stdin", io.StringIO("\n" * len(kept) + "jar\n"))
+    assert ssod("-c", cfg, "label", run)[0] == 0
+    labels = yaml.safe_load((run / "labels.yaml").read_text())
+    assert labels == {"clusters": {doc["small"][0]["id"]: "jar"}, "skipped": kept}
