@@ -522,6 +522,22 @@ class DiscoveryConfig(Section):
         " with the 2,000-step embedding (the paper used 0.6 on its embedding; README).",
     )
     min_members: int = Field(8, ge=1, description="Clusters with fewer proposals are dropped.")
+    part_inside: float = Field(
+        0.8,
+        ge=0,
+        le=1,
+        description="A cluster's member with at least this share of its box inside a bigger"
+        " member's box of its frame, at an IoU under part_iou, is a part of that view (the"
+        " proposals' scales give an object's whole box and its parts' boxes) and leaves the"
+        " cluster before the least cluster size; 0 = off (README, discovery).",
+    )
+    part_iou: float = Field(
+        0.5,
+        gt=0,
+        le=1,
+        description="Two members of a frame at this IoU or more are two views of the whole,"
+        " not a part and its whole (the 0.5 that puts a proposal on an instance).",
+    )
     small_min_members: int = Field(
         2,
         ge=0,

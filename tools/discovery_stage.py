@@ -28,6 +28,7 @@ import numpy as np
 
 from discovery.evaluation import discovery_scores
 from discovery.meanshift import MeanShift, drop_small
+from discovery.parts import parts_dropped
 from discovery.places import joined_fragments, split_by_place
 from mapping import imageio
 from mapping.errors import InputError
@@ -63,7 +64,7 @@ def discover(
         else np.ones(len(table), bool)
     )
     centres = proposal_places(run, seq, table, cfg, progress)
-    every = shifted_labels(vectors, bandwidth, cfg, chosen, centres)
+    every = shifted_labels(vectors, bandwidth, cfg, chosen, centres, table)
     labels = drop_small(every, cfg.min_members)
     small = small_clusters(every, labels, cfg)
     seconds = time.perf_counter() - started
@@ -95,7 +96,11 @@ def discover(
         )
         sweep = []
         for n, b in enumerate(cfg.sweep):
-            swept = cluster_labels(vectors, b, cfg, chosen, centres) if b != bandwidth else labels
+            swept = (
+                cluster_labels(vectors, b, cfg, chosen, centres, table)
+                if b != bandwidth
+                else labels
+            )
             if progress:
                 progress("bandwidth sweep", n + 1, len(cfg.sweep))
             s = discovery_scores(swept[annotated], gt, cfg.min_members)
@@ -158,10 +163,12 @@ def cluster_labels(
     cfg: DiscoveryConfig,
     chosen: np.ndarray | None = None,
     centres_m: np.ndarray | None = None,
+    table: ProposalTable | None = None,
 ) -> np.ndarray:
     """(N,) the kept cluster of each embedding: ``shifted_labels`` with clusters under
     ``min_members`` dropped (-1), the rest numbered by decreasing size."""
-    return drop_small(shifted_labels(vectors, bandwidth, cfg, chosen, centres_m), cfg.min_members)
+    every = shifted_labels(vectors, bandwidth, cfg, chosen, centres_m, table)
+    return drop_small(every, cfg.min_members)
 
 
 def small_clusters(every: np.ndarray, kept: np.ndarray, cfg: DiscoveryConfig) -> np.ndarray:
@@ -183,10 +190,12 @@ def shifted_labels(
     cfg: DiscoveryConfig,
     chosen: np.ndarray | None = None,
     centres_m: np.ndarray | None = None,
+    table: ProposalTable | None = None,
 ) -> np.ndarray:
     """(N,) mean-shift cluster of each embedding (of the ``chosen`` ones; the rest -1), split
-    by the places ``centres_m`` (N, 3) when given and their fragments of one place joined;
-    clusters of any size."""
+    by the places ``centres_m`` (N, 3) when given and their fragments of one place joined,
+    given the proposals' ``table`` each part of a bigger member of its frame left out
+    (``parts_dropped``); clusters of any size."""
     labels = np.full(len(vectors), -1, np.int64)
     chosen = np.ones(len(vectors), bool) if chosen is None else chosen
     if not chosen.any():
@@ -200,6 +209,9 @@ def shifted_labels(
             labels = joined_fragments(
                 labels, vectors, centres_m, cfg.min_members, cfg.fragment_radius_m, alike
             )
+    if table is not None:
+        labels = parts_dropped(labels, table.frame, table.boxes_xyxy_px, cfg.part_inside,
+                               cfg.part_iou)  # fmt: skip
     return labels
 
 

@@ -166,11 +166,25 @@ def test_discover_writes_clusters_plots_and_scores(ssod, scans, tmp_path):
     assert sum(sizes) + doc["unclustered"] == len(rows)
     for member in doc["clusters"][0]["members"]:
         assert int(rows[member["proposal"]].split(",")[0]) == member["frame"]
+    # No kept cluster holds a part of another member's view of its frame.
+    from discovery.parts import parts_dropped
+    from tools.discovery_stage import read_cluster_labels
+
+    labels = read_cluster_labels(run / "clusters.json", len(rows))
+    frames = np.array([int(r.split(",")[0]) for r in rows])
+    boxes = np.array([[float(v) for v in r.split(",")[2:6]] for r in rows])
+    assert (parts_dropped(labels, frames, boxes) == labels).all()
     for name in ("cluster_montage.png", "discovery_pr.png", "tsne.png"):
         assert (run / name).stat().st_size > 0, name
     d = json.loads((run / "metrics.json").read_text())["discovery"]
     assert d["clusters"] == len(doc["clusters"]) and 0.0 <= d["precision"] <= 1.0
     assert [s["bandwidth"] for s in d["sweep"]] == [0.4, 0.8]
+    # The parts are there to leave: kept, clusters hold some.
+    kept_parts = tmp_path / "parts.yaml"
+    kept_parts.write_text(cfg.read_text().replace("{min_members", "{part_inside: 0, min_members"))
+    assert ssod("-c", kept_parts, "discover", run, "--bandwidth", "0.8")[0] == 0
+    with_parts = read_cluster_labels(run / "clusters.json", len(rows))
+    assert (parts_dropped(with_parts, frames, boxes) != with_parts).any()
 
 
 def test_discover_without_embeddings_says_what_to_run(ssod, scans, tmp_path):
