@@ -323,8 +323,11 @@ def test_look_alikes_standing_apart_are_discovered_as_separate_objects(discovere
     shutil.copytree(root / "g1", run)
     vectors = np.load(run / "embeddings.npy")
     np.save(run / "embeddings.npy", np.tile(vectors[:1], (len(vectors), 1)))
-    # Fragments of places 0.1 m apart would join again at the default 0.2 m.
-    config = _with_discovery(tmp_path, place_radius_m=0.1, bandwidth=0.5, fragment_radius_m=0)
+    # Fragments of places 0.1 m apart would join again at the default 0.2 m; every member of a
+    # place stays (no parts left out).
+    config = _with_discovery(
+        tmp_path, place_radius_m=0.1, bandwidth=0.5, fragment_radius_m=0, part_inside=0
+    )
     seq = run_sequence(run, config)
     table = ProposalTable.read(run / "proposals.csv", len(seq))
     places = proposal_places(run, seq, table, config.discovery)
@@ -338,7 +341,9 @@ def test_look_alikes_standing_apart_are_discovered_as_separate_objects(discovere
     appearance_only = _with_discovery(tmp_path, place_radius_m=0, bandwidth=0.5)
     assert discover(run, appearance_only)["clusters"] == 1
     # Joined, a cluster is one kept place or whole places too small to keep alone.
-    joining = _with_discovery(tmp_path, place_radius_m=0.1, bandwidth=0.5, fragment_radius_m=0.3)
+    joining = _with_discovery(
+        tmp_path, place_radius_m=0.1, bandwidth=0.5, fragment_radius_m=0.3, part_inside=0
+    )
     assert discover(run, joining)["fragment_radius_m"] == 0.3
     joined = read_cluster_labels(run / "clusters.json", len(table))
     sizes = np.bincount(expected)
