@@ -64,9 +64,9 @@ def discover(
         else np.ones(len(table), bool)
     )
     centres = proposal_places(run, seq, table, cfg, progress)
-    every = shifted_labels(vectors, bandwidth, cfg, chosen, centres, table)
-    labels = drop_small(every, cfg.min_members)
-    small = small_clusters(every, labels, cfg)
+    shifted = shifted_labels(vectors, bandwidth, cfg, chosen, centres, table)
+    labels = drop_small(shifted, cfg.min_members)
+    small = small_clusters(shifted, labels, cfg)
     seconds = time.perf_counter() - started
     imageio.atomic_write_text(
         run / CLUSTERS, clusters_json(table, seq, labels, bandwidth, cfg, small)
@@ -96,11 +96,10 @@ def discover(
         )
         sweep = []
         for n, b in enumerate(cfg.sweep):
-            swept = (
-                cluster_labels(vectors, b, cfg, chosen, centres, table)
-                if b != bandwidth
-                else labels
-            )
+            swept = labels
+            if b != bandwidth:
+                shifted_b = shifted_labels(vectors, b, cfg, chosen, centres, table)
+                swept = drop_small(shifted_b, cfg.min_members)
             if progress:
                 progress("bandwidth sweep", n + 1, len(cfg.sweep))
             s = discovery_scores(swept[annotated], gt, cfg.min_members)
@@ -155,20 +154,6 @@ def read_cluster_labels(path: Path, proposals: int, small: bool = False) -> np.n
     except (json.JSONDecodeError, KeyError, TypeError, ValueError) as err:
         raise InputError(path, f"not a clusters.json written by ssod discover ({err})") from None
     return labels
-
-
-def cluster_labels(
-    vectors: np.ndarray,
-    bandwidth: float,
-    cfg: DiscoveryConfig,
-    chosen: np.ndarray | None = None,
-    centres_m: np.ndarray | None = None,
-    table: ProposalTable | None = None,
-) -> np.ndarray:
-    """(N,) the kept cluster of each embedding: ``shifted_labels`` with clusters under
-    ``min_members`` dropped (-1), the rest numbered by decreasing size."""
-    every = shifted_labels(vectors, bandwidth, cfg, chosen, centres_m, table)
-    return drop_small(every, cfg.min_members)
 
 
 def small_clusters(every: np.ndarray, kept: np.ndarray, cfg: DiscoveryConfig) -> np.ndarray:
