@@ -131,6 +131,8 @@ def drop_small(labels: np.ndarray, min_members: int) -> np.ndarray:
     by decreasing size (ties: the lower old label first)."""
     labels = np.asarray(labels)
     ids, sizes = np.unique(labels[labels >= 0], return_counts=True)
+    if not len(ids):
+        return np.full(labels.shape, -1, np.int64)
     big = sizes >= min_members
     kept = ids[big][np.lexsort((ids[big], -sizes[big]))]
     renumbered = np.full(int(ids.max()) + 1 if len(ids) else 0, -1, np.int64)

@@ -13,7 +13,7 @@ mean-shift and writes, atomically:
 - metrics ``discovery.*``: ``precision``, ``recall`` and ``instances`` over the instances with
   at least ``min_members`` proposals (the ones a kept cluster can hold), the same over every
   instance (``*_all_instances``, the paper's average), ``clusters``, ``bandwidth``,
-  ``clustered`` (proposals in a kept cluster), ``seconds``, and ``sweep``.
+  ``clustered`` (proposals in a kept cluster), ``small_clusters``, ``seconds``, and ``sweep``.
 """
 
 from __future__ import annotations

@@ -346,8 +346,9 @@ def ssod_cluster(run: Path, seq: Sequence, table: ProposalTable, labels: Path | 
     for c, instance in named.items():
         target[cluster == c] = instance
     kept = int(read_cluster_labels(run / CLUSTERS, len(table)).max(initial=-1)) + 1
+    small = set(np.unique(cluster[cluster >= kept]).tolist())
     result = {"target": target, "spent": spent, "named": len(named), "source": source,
-              "named_small": sum(c >= kept for c in named), "extra_names": extra}  # fmt: skip
+              "named_small": len(small & set(named)), "extra_names": extra}  # fmt: skip
     positive = target > 0
     near_named = np.zeros(len(table), bool)
     for f in np.unique(table.frame[positive]):

@@ -41,3 +41,6 @@ def test_drop_small_removes_small_clusters_and_renumbers_by_size():
     labels = np.array([3, 3, 1, 1, 1, 1, 2, 0, 0, 0, 4, 4, 4])
     # Sizes 4, 3, 3 kept (ties: the lower old label first); 2 and 1 members dropped.
     assert drop_small(labels, 3).tolist() == [-1, -1, 0, 0, 0, 0, -1, 1, 1, 1, 2, 2, 2]
+    # Nothing clustered (nothing chosen, or every cluster already taken): nothing to keep.
+    assert drop_small(np.array([-1, -1]), 3).tolist() == [-1, -1]
+    assert drop_small(np.array([], np.int64), 3).tolist() == []

@@ -500,6 +500,19 @@ def test_small_clusters_follow_the_kept_ones_and_only_naming_reads_them(discover
     assert json.loads((run / "clusters.json").read_text())["small"] == []
 
 
+def test_small_clusters_are_none_where_every_cluster_was_kept():
+    from tools.config import DiscoveryConfig
+    from tools.discovery_stage import small_clusters
+
+    cfg = DiscoveryConfig()  # min_members 8, small_min_members 2
+    every = np.array([0] * 8 + [1] * 9 + [-1])
+    kept = np.array([1] * 8 + [0] * 9 + [-1])
+    assert small_clusters(every, kept, cfg).tolist() == kept.tolist()
+    every = np.array([0] * 8 + [1] * 3 + [2])
+    kept = np.array([0] * 8 + [-1] * 4)
+    assert small_clusters(every, kept, cfg).tolist() == [0] * 8 + [1] * 3 + [-1]
+
+
 def test_the_oracle_names_an_instance_whose_only_cluster_is_small(tmp_path):
     from types import SimpleNamespace
 
