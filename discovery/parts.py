@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from mapping.geometry import box_intersections, box_iou
+from mapping.geometry import box_intersections
 
 
 def parts_dropped(
@@ -47,7 +47,9 @@ def _parts(boxes: np.ndarray, inside_share: float, max_iou: float) -> np.ndarray
     """(M,) bool: which of one frame's (M, 4) boxes of one cluster are parts of a bigger one."""
     area = (boxes[:, 2] - boxes[:, 0]) * (boxes[:, 3] - boxes[:, 1])
     inside = box_intersections(boxes[:, :2], boxes[:, 2:], boxes[:, :2], boxes[:, 2:])
+    union = area[:, None] + area[None] - inside
     with np.errstate(divide="ignore", invalid="ignore"):
         share = np.where(area[:, None] > 0, inside / area[:, None], 0.0)
+        iou = np.where(union > 0, inside / union, 0.0)
     part_of = (area[None, :] > area[:, None]) & (share >= inside_share)
-    return (part_of & (box_iou(boxes, boxes) < max_iou)).any(axis=1)
+    return (part_of & (iou < max_iou)).any(axis=1)

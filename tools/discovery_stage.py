@@ -136,24 +136,38 @@ def read_embeddings(path: Path, proposals: int) -> np.ndarray:
     return vectors.astype(np.float32, copy=False)
 
 
-def read_cluster_labels(path: Path, proposals: int, small: bool = False) -> np.ndarray:
-    """(N,) the cluster of each proposal in a ``clusters.json`` (-1: none), the ``small``
-    clusters too when asked (a file without them has none), or a clear error."""
+def read_cluster_labels(path: Path, proposals: int) -> np.ndarray:
+    """(N,) the kept cluster of each proposal in a ``clusters.json`` (-1: none), or a clear
+    error: what discovery found, the small clusters left out."""
+    labels, kept = read_clusters(path, proposals)
+    return np.where(labels < kept, labels, -1)
+
+
+def read_clusters(path: Path, proposals: int) -> tuple[np.ndarray, int]:
+    """((N,) the cluster of each proposal in a ``clusters.json``, its small clusters included
+    (-1: none; a file without them has none), how many ids the kept clusters take: the small
+    ones' ids lie above them), or a clear error."""
     path = Path(path)
     if not path.is_file():
         raise InputError(path, "no clusters: run `ssod discover` on this run folder first")
     try:
         document = json.loads(path.read_text())
         labels = np.full(proposals, -1, np.int64)
-        listed = document["clusters"] + (document.get("small", []) if small else [])
-        for cluster in listed:
-            ids = np.array([m["proposal"] for m in cluster["members"]], np.int64)
-            if len(ids) and (ids.min() < 0 or ids.max() >= proposals):
-                raise ValueError(f"a member lies outside the {proposals} proposals")
-            labels[ids] = int(cluster["id"])
+        _label_members(labels, document["clusters"])
+        kept = int(labels.max(initial=-1)) + 1
+        _label_members(labels, document.get("small", []))
     except (json.JSONDecodeError, KeyError, TypeError, ValueError) as err:
         raise InputError(path, f"not a clusters.json written by ssod discover ({err})") from None
-    return labels
+    return labels, kept
+
+
+def _label_members(labels: np.ndarray, clusters: list[dict]) -> None:
+    """Writes each listed cluster's id into ``labels`` at its members' proposals."""
+    for cluster in clusters:
+        ids = np.array([m["proposal"] for m in cluster["members"]], np.int64)
+        if len(ids) and (ids.min() < 0 or ids.max() >= len(labels)):
+            raise ValueError(f"a member lies outside the {len(labels)} proposals")
+        labels[ids] = int(cluster["id"])
 
 
 def small_clusters(every: np.ndarray, kept: np.ndarray, cfg: DiscoveryConfig) -> np.ndarray:

@@ -59,7 +59,7 @@ from perception.embedder import Embedder, rebuilt
 from perception.frcnn import device_of
 from perception.table import EMBEDDINGS, PROPOSALS, ProposalTable
 from tools.config import EmbeddingConfig, PerceptionConfig, SsodConfig
-from tools.discovery_stage import CLUSTERS, read_cluster_labels, read_embeddings
+from tools.discovery_stage import CLUSTERS, read_clusters, read_embeddings
 from tools.figures import png_bytes, pyplot
 from tools.frcnn_fewshot import (
     detector_from_record,
@@ -333,7 +333,7 @@ def ssod_cluster(run: Path, seq: Sequence, table: ProposalTable, labels: Path | 
     oracle on the annotations; ``named_small`` counts the small clusters named): ``target``
     per proposal, the class id of a named cluster's member, ``BACKGROUND`` for a
     proposal overlapping no named one of its frame above ``background_iou``, -1 for the rest."""
-    cluster = read_cluster_labels(run / CLUSTERS, len(table), small=True)
+    cluster, kept = read_clusters(run / CLUSTERS, len(table))
     path = labels if labels is not None else run / LABELS
     extra: dict[int, tuple[str, str]] = {}
     if labels is not None or path.is_file():
@@ -345,7 +345,6 @@ def ssod_cluster(run: Path, seq: Sequence, table: ProposalTable, labels: Path | 
     target = np.full(len(table), -1, np.int64)
     for c, instance in named.items():
         target[cluster == c] = instance
-    kept = int(read_cluster_labels(run / CLUSTERS, len(table)).max(initial=-1)) + 1
     small = set(np.unique(cluster[cluster >= kept]).tolist())
     result = {"target": target, "spent": spent, "named": len(named), "source": source,
               "named_small": len(small & set(named)), "extra_names": extra}  # fmt: skip

@@ -9,7 +9,6 @@ on from the first cluster not yet answered.
 
 from __future__ import annotations
 
-import json
 from collections.abc import Callable
 from pathlib import Path
 
@@ -20,7 +19,7 @@ from mapping import imageio
 from mapping.errors import InputError
 from perception.table import PROPOSALS, ProposalTable
 from tools.config import SsodConfig
-from tools.discovery_stage import CLUSTERS, cluster_montage, read_cluster_labels
+from tools.discovery_stage import CLUSTERS, cluster_montage, read_clusters
 from tools.runs import run_sequence
 
 LABELS = "labels.yaml"
@@ -75,15 +74,13 @@ def label(
     run = Path(run)
     seq = run_sequence(run, config)
     table = ProposalTable.read(run / PROPOSALS, len(seq))
-    cluster = read_cluster_labels(run / CLUSTERS, len(table), small=True)
+    cluster, _ = read_clusters(run / CLUSTERS, len(table))
     path = run / LABELS
     named, skipped = {}, []
     if path.is_file():
         previous = read_labels(path)
         named, skipped = previous["clusters"], previous["skipped"]
-    document = json.loads((run / CLUSTERS).read_text())
-    listed = document["clusters"] + document.get("small", [])
-    order = [int(c["id"]) for c in listed][: limit or None]
+    order = np.unique(cluster[cluster >= 0]).tolist()[: limit or None]  # ids as listed
     views = run / "label_views"
     views.mkdir(exist_ok=True)
     for c in order:

@@ -474,7 +474,7 @@ def test_fewshot_gives_each_draw_nested_examples_over_k(discovered, tmp_path, mo
 
 
 def test_small_clusters_follow_the_kept_ones_and_only_naming_reads_them(discovered, tmp_path):
-    from tools.discovery_stage import discover, read_cluster_labels
+    from tools.discovery_stage import discover, read_cluster_labels, read_clusters
 
     root, _, _ = discovered
     run = tmp_path / "g1"
@@ -493,7 +493,7 @@ def test_small_clusters_follow_the_kept_ones_and_only_naming_reads_them(discover
     assert sum(len(c["members"]) for c in kept) + doc["unclustered"] == n
     assert metrics["clusters"] == len(kept)
     assert (read_cluster_labels(run / "clusters.json", n) < len(kept)).all()
-    every = read_cluster_labels(run / "clusters.json", n, small=True)
+    every, _ = read_clusters(run / "clusters.json", n)
     assert every.max() == len(kept) + len(small) - 1
     off = _with_discovery(tmp_path, min_members=6, small_min_members=0)
     discover(run, off)
